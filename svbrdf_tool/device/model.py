@@ -1,0 +1,330 @@
+"""The lightstage device: LEDs, camera, sample region and radiometry (DESIGN.md section 4).
+
+A :class:`Device` is loaded from ``device.json`` (+ an optional ``.npz`` of LED
+arrays), or built from a preset (``builtin:NAME`` or just ``NAME``, see
+:data:`svbrdf_tool.device.presets.DEVICE_PRESETS`).  Its :attr:`Device.fingerprint`
+is the sha256 of the canonical content (geometry, radiometry, camera; not the
+name), so two files describing the same device agree.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..schema import read_json, validate
+from .camera import Camera
+
+FORMAT = "svbrdf-tool/device"
+MAX_LEDS = 100_000
+
+
+@dataclass(frozen=True, eq=False)
+class Device:
+    """A calibrated near-field lightstage.
+
+    Attributes
+    ----------
+    name : str
+    led_positions_mm : (L, 3) float64
+        LED centres, world frame (mm).
+    led_normals : (L, 3) float64
+        Unit LED normals, pointing into the box.
+    led_intensity : (L, 3) float64
+        Calibrated RGB intensity I_l (device units; default ones).
+    led_groups : (L,) int64
+        Group of each LED for the diffuse lumitexel (0 .. G-1).
+    led_panel_rc : (L, 3) int64
+        Panel, row and column of each LED, for unfolded pictures.
+    camera : Camera
+    sample_size_mm : (2,) float64
+        Sample region width (x) and height (y), mm, centred at the origin.
+    radiometric_scale : float
+        Device units per camera unit per second of exposure.
+    color_matrix : (3, 3) float64
+        Camera RGB to device RGB (identity by default).
+    angular_cos, angular_value : (T,) float64 or None
+        Tabulated LED angular profile Psi(cos); ``None`` means Psi = 1.
+    flat_field : (H, W, 3) float32 or None
+        Camera values are divided by it (``None``: no flat field).
+    """
+
+    name: str
+    led_positions_mm: np.ndarray
+    led_normals: np.ndarray
+    led_intensity: np.ndarray
+    led_groups: np.ndarray
+    led_panel_rc: np.ndarray
+    camera: Camera
+    sample_size_mm: np.ndarray = field(default_factory=lambda: np.array([200.0, 200.0]))
+    radiometric_scale: float = 1.0
+    color_matrix: np.ndarray = field(default_factory=lambda: np.eye(3))
+    angular_cos: np.ndarray | None = None
+    angular_value: np.ndarray | None = None
+    flat_field: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ counts
+    @property
+    def n_leds(self) -> int:
+        return int(self.led_positions_mm.shape[0])
+
+    @property
+    def n_groups(self) -> int:
+        return int(self.led_groups.max()) + 1
+
+    # ---------------------------------------------------------------- physics
+    def angular_profile(self, cos_theta):
+        """Psi_l(cos): the tabulated profile, linearly interpolated (1 if none)."""
+        if self.angular_cos is None:
+            return np.ones_like(np.asarray(cos_theta, dtype=float))
+        return np.interp(cos_theta, self.angular_cos, self.angular_value)
+
+    @functools.cached_property
+    def group_matrix(self) -> np.ndarray:
+        """(L, G) float32 averaging matrix: ``lumitexel @ group_matrix`` is the group mean."""
+        L, G = self.n_leds, self.n_groups
+        A = np.zeros((L, G), np.float32)
+        A[np.arange(L), self.led_groups] = 1.0
+        A /= A.sum(axis=0, keepdims=True)
+        return A
+
+    def texel_positions_mm(self, resolution: int) -> np.ndarray:
+        """(R*R, 3) texel centres, row-major (row 0 at +y, column 0 at -x), z = 0."""
+        W, H = self.sample_size_mm
+        j = (np.arange(resolution) + 0.5) * (W / resolution) - W / 2
+        i = H / 2 - (np.arange(resolution) + 0.5) * (H / resolution)
+        x, y = np.meshgrid(j, i)
+        return np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=-1)
+
+    # ------------------------------------------------------------ identity/IO
+    @functools.cached_property
+    def fingerprint(self) -> str:
+        """sha256 over the canonical content (float64 little-endian arrays, sorted keys)."""
+        h = hashlib.sha256()
+        h.update(b"svbrdf-tool/device/v1")
+        parts = {
+            "led_positions_mm": self.led_positions_mm,
+            "led_normals": self.led_normals,
+            "led_intensity": self.led_intensity,
+            "led_groups": self.led_groups,
+            "camera.K": self.camera.K,
+            "camera.R": self.camera.R,
+            "camera.t": self.camera.t,
+            "camera.dist": self.camera.dist,
+            "camera.size": np.array([self.camera.width, self.camera.height]),
+            "sample_size_mm": self.sample_size_mm,
+            "radiometric_scale": np.array([self.radiometric_scale]),
+            "color_matrix": self.color_matrix,
+        }
+        if self.angular_cos is not None:
+            parts["angular_cos"] = self.angular_cos
+            parts["angular_value"] = self.angular_value
+        if self.flat_field is not None:
+            parts["flat_field"] = self.flat_field
+        for key in sorted(parts):
+            a = np.ascontiguousarray(parts[key])
+            a = a.astype("<i8") if a.dtype.kind in "iu" else a.astype("<f8")
+            h.update(key.encode())
+            h.update(str(a.shape).encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
+
+    def to_json(self, arrays_file: str | None = None) -> dict:
+        leds: dict = {"count": self.n_leds}
+        if arrays_file:
+            leds["arrays"] = arrays_file
+        else:
+            leds.update(
+                positions_mm=self.led_positions_mm.tolist(),
+                normals=self.led_normals.tolist(),
+                intensity=self.led_intensity.tolist(),
+                groups=self.led_groups.tolist(),
+                panel_rc=self.led_panel_rc.tolist(),
+            )
+        if self.angular_cos is not None:
+            leds["angular_profile"] = {"cos": self.angular_cos.tolist(), "value": self.angular_value.tolist()}
+        doc = {
+            "format": FORMAT,
+            "version": 1,
+            "name": self.name,
+            "leds": leds,
+            "camera": self.camera.to_json(),
+            "sample": {"size_mm": np.asarray(self.sample_size_mm, float).tolist()},
+            "radiometry": {"scale": float(self.radiometric_scale), "color_matrix": self.color_matrix.tolist()},
+        }
+        return doc
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write ``path`` (device.json) with the LED arrays in ``<stem>.npz`` beside it.
+
+        A flat field, if any, is written as ``<stem>_flat_field.exr``.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        npz = path.with_suffix(".npz")
+        np.savez_compressed(
+            npz,
+            positions_mm=self.led_positions_mm,
+            normals=self.led_normals,
+            intensity=self.led_intensity,
+            groups=self.led_groups,
+            panel_rc=self.led_panel_rc,
+        )
+        doc = self.to_json(arrays_file=npz.name)
+        if self.flat_field is not None:
+            from ..io.images import write_exr
+
+            ff = path.with_name(path.stem + "_flat_field.exr")
+            write_exr(ff, self.flat_field)
+            doc["radiometry"]["flat_field"] = ff.name
+        path.write_text(json.dumps(doc, indent=1) + "\n")
+        return path
+
+
+def _array(doc_leds: dict, npz, key: str, path, shape_tail, dtype, default=None, n=None):
+    if key in doc_leds:
+        a = np.asarray(doc_leds[key], dtype=dtype)
+    elif npz is not None and key in npz.files:
+        a = np.asarray(npz[key], dtype=dtype)
+    elif default is not None:
+        return default
+    else:
+        raise InputError(f"leds.{key} is missing", path)
+    if a.shape[1:] != tuple(shape_tail) or (n is not None and a.shape[0] != n):
+        want = (n if n is not None else "L",) + tuple(shape_tail)
+        raise InputError(f"leds.{key} has shape {a.shape}, expected {want}", path)
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise InputError(f"leds.{key} holds NaN or Inf", path)
+    return a
+
+
+def device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Device:
+    """Build a :class:`Device` from a parsed, schema-valid device document."""
+    validate(doc, "device", path)
+    base_dir = Path(base_dir) if base_dir is not None else Path(".")
+    leds = doc["leds"]
+    npz = None
+    if "arrays" in leds:
+        npz_path = base_dir / leds["arrays"]
+        if leds.get("count", 0) > MAX_LEDS:
+            raise InputError(f"leds.count {leds['count']} exceeds the limit of {MAX_LEDS}", path)
+        try:
+            npz = np.load(npz_path, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise InputError(f"cannot read LED arrays ({e})", npz_path) from None
+    pos = _array(leds, npz, "positions_mm", path, (3,), np.float64)
+    n = pos.shape[0]
+    if n == 0 or n > MAX_LEDS:
+        raise InputError(f"device has {n} LEDs; 1 to {MAX_LEDS} are allowed", path)
+    if "count" in leds and leds["count"] != n:
+        raise InputError(f"leds.count is {leds['count']} but {n} LED positions are given", path)
+    normals = _array(leds, npz, "normals", path, (3,), np.float64, n=n)
+    lengths = np.linalg.norm(normals, axis=1)
+    if np.any(lengths < 1e-6):
+        raise InputError("leds.normals holds a zero vector", path)
+    normals = normals / lengths[:, None]
+    intensity = _array(leds, npz, "intensity", path, (3,), np.float64, default=np.ones((n, 3)), n=n)
+    if np.any(intensity < 0):
+        raise InputError("leds.intensity must be >= 0", path)
+    groups = _array(leds, npz, "groups", path, (), np.int64, default=np.arange(n), n=n)
+    if groups.min() < 0:
+        raise InputError("leds.groups must be >= 0", path)
+    used = np.unique(groups)
+    if used.size != groups.max() + 1:
+        raise InputError("leds.groups must use every index from 0 to G-1", path)
+    panel_rc = _array(leds, npz, "panel_rc", path, (3,), np.int64, default=np.stack([np.zeros(n, int), np.zeros(n, int), np.arange(n)], 1), n=n)
+    ang_cos = ang_val = None
+    if "angular_profile" in leds:
+        ang_cos = np.asarray(leds["angular_profile"]["cos"], float)
+        ang_val = np.asarray(leds["angular_profile"]["value"], float)
+        if ang_cos.shape != ang_val.shape or np.any(np.diff(ang_cos) <= 0):
+            raise InputError("leds.angular_profile: cos must increase and match value in length", path)
+    cam = doc["camera"]
+    K = np.asarray(cam["K"], float)
+    R = np.asarray(cam["R"], float)
+    if abs(np.linalg.det(R) - 1) > 1e-3 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
+        raise InputError("camera.R is not a rotation matrix", path)
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError("camera.K must have positive focal lengths", path)
+    camera = Camera(
+        width=int(cam["width"]),
+        height=int(cam["height"]),
+        K=K,
+        R=R,
+        t=np.asarray(cam["t"], float),
+        dist=np.asarray(cam.get("distortion", [0, 0, 0, 0, 0]), float),
+    )
+    rad = doc.get("radiometry", {})
+    cm = np.asarray(rad.get("color_matrix", np.eye(3)), float)
+    flat = None
+    if "flat_field" in rad:
+        from ..io.images import read_image
+
+        flat = read_image(base_dir / rad["flat_field"], channels=3)
+        if flat.shape[:2] != (camera.height, camera.width):
+            raise InputError(
+                f"radiometry.flat_field is {flat.shape[1]}x{flat.shape[0]}, camera is {camera.width}x{camera.height}",
+                path,
+            )
+        if not np.all(np.isfinite(flat)) or np.any(flat <= 0):
+            raise InputError("radiometry.flat_field must be finite and > 0", path)
+    return Device(
+        name=doc["name"],
+        led_positions_mm=pos,
+        led_normals=normals,
+        led_intensity=intensity,
+        led_groups=groups,
+        led_panel_rc=panel_rc,
+        camera=camera,
+        sample_size_mm=np.asarray(doc["sample"]["size_mm"], float),
+        radiometric_scale=float(rad.get("scale", 1.0)),
+        color_matrix=cm,
+        angular_cos=ang_cos,
+        angular_value=ang_val,
+        flat_field=flat,
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _preset(name: str) -> Device:
+    from .presets import DEVICE_PRESETS
+
+    return DEVICE_PRESETS[name]()
+
+
+def load_device(name_or_path: str | os.PathLike | Device, base_dir: str | os.PathLike | None = None) -> Device:
+    """Load a device: a :class:`Device`, a preset name (``builtin:NAME`` or ``NAME``) or a device.json path.
+
+    Relative paths are resolved against ``base_dir`` (default: the working directory).
+
+    >>> load_device("builtin:lightstage-12288").n_leds
+    12288
+    """
+    from .presets import DEVICE_PRESETS
+
+    if isinstance(name_or_path, Device):
+        return name_or_path
+    s = os.fspath(name_or_path)
+    if s.startswith("builtin:") or (s in DEVICE_PRESETS):
+        name = s.split(":", 1)[1] if s.startswith("builtin:") else s
+        if name not in DEVICE_PRESETS:
+            raise InputError(f"unknown device preset '{name}'; valid presets: {', '.join(sorted(DEVICE_PRESETS))}")
+        return _preset(name)
+    path = Path(s)
+    if base_dir is not None and not path.is_absolute():
+        path = Path(base_dir) / path
+    if path.is_dir():
+        path = path / "device.json"
+    if not path.exists():
+        raise InputError(
+            f"no such device file (and not a preset; valid presets: {', '.join(sorted(DEVICE_PRESETS))})", path
+        )
+    doc = read_json(path)
+    return device_from_json(doc, path=path, base_dir=path.parent)

@@ -1,0 +1,139 @@
+"""Image I/O through OpenImageIO.
+
+Pitfalls handled here (see FIELD-NOTES): EXR sorts channels by name, so channels
+are looked up by name; ``ImageInput.open`` returns ``None`` on failure; PNGs of
+data must be tagged Raw so no sRGB chunk is written.  Every failure raises
+:class:`~svbrdf_tool.errors.InputError` naming the file.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError, OutputError
+
+MAX_PIXELS = 1 << 28  # refuse images above 268 M pixels before reading them
+
+
+def _oiio():
+    import OpenImageIO as oiio
+
+    return oiio
+
+
+def image_spec(path) -> tuple[int, int, int, str]:
+    """``(width, height, channels, format)`` of an image without reading the pixels."""
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(os.fspath(path))
+    if inp is None:
+        msg = oiio.geterror() or "unreadable image"
+        raise InputError(f"cannot open image ({msg.strip().splitlines()[0] if msg.strip() else 'unreadable'})", path)
+    try:
+        spec = inp.spec()
+        return spec.width, spec.height, spec.nchannels, str(spec.format)
+    finally:
+        inp.close()
+
+
+def read_image(path, channels: int | None = None, dtype: str = "float") -> np.ndarray:
+    """Read an image as (H, W, C) float32 (or uint16 with ``dtype="uint16"``).
+
+    EXR channels are picked by name (R, G, B[, A] or Y); 16-bit integer files are
+    returned normalised to [0, 1] for ``dtype="float"``.  With ``channels=3`` a
+    one-channel image is broadcast to RGB and an alpha channel dropped.
+    """
+    oiio = _oiio()
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise InputError("file not found", path)
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        msg = (oiio.geterror() or "").strip()
+        raise InputError(f"cannot open image ({msg.splitlines()[0] if msg else 'unreadable or corrupt'})", path)
+    try:
+        spec = inp.spec()
+        if spec.width * spec.height * spec.nchannels > MAX_PIXELS:
+            raise InputError(f"image of {spec.width}x{spec.height}x{spec.nchannels} is too large", path)
+        names = list(spec.channelnames)
+        data = inp.read_image(0, 0, 0, spec.nchannels, "uint16" if dtype == "uint16" else "float")
+        if data is None:
+            msg = (inp.geterror() or "").strip()
+            raise InputError(f"cannot read pixels ({msg.splitlines()[0] if msg else 'truncated or corrupt'})", path)
+    finally:
+        inp.close()
+    data = np.asarray(data).reshape(spec.height, spec.width, spec.nchannels)
+    if channels is None:
+        return data
+    wanted = ["R", "G", "B", "A"][:channels] if channels > 1 else ["Y"]
+    idx = []
+    for c, name in enumerate(wanted):
+        if name in names:
+            idx.append(names.index(name))
+        elif len(names) == 1:
+            idx.append(0)
+        elif c < len(names) and not any(n in names for n in ("R", "G", "B")):
+            idx.append(c)
+        else:
+            raise InputError(f"image has channels {','.join(names)}; expected {','.join(wanted)}", path)
+    return np.ascontiguousarray(data[..., idx])
+
+
+def _write(path, array: np.ndarray, fmt: str, attrs: dict, channel_names=None):
+    oiio = _oiio()
+    path = Path(path)
+    a = np.ascontiguousarray(array)
+    if a.ndim == 2:
+        a = a[..., None]
+    h, w, c = a.shape
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    if channel_names is None:
+        channel_names = {1: ["Y"], 2: ["R", "G"], 3: ["R", "G", "B"], 4: ["R", "G", "B", "A"]}[c]
+    spec.channelnames = tuple(channel_names)
+    for k, v in attrs.items():
+        spec.attribute(k, v)
+    out = oiio.ImageOutput.create(os.fspath(path))
+    if out is None or not out.open(os.fspath(path), spec):
+        raise OutputError(f"cannot write image ({(oiio.geterror() or 'unknown error').strip()})", path)
+    try:
+        ok = out.write_image(a)
+    finally:
+        out.close()
+    if not ok:
+        raise OutputError(f"cannot write image ({(out.geterror() or 'unknown error').strip()})", path)
+    return path
+
+
+def write_exr(path, array: np.ndarray, half: bool = False, channel_names=None) -> Path:
+    """Write a linear EXR (zip, lossless), float32 or half."""
+    a = np.asarray(array, np.float32)
+    return _write(path, a, "half" if half else "float", {"compression": "zip"}, channel_names)
+
+
+def write_png16(path, array01: np.ndarray) -> Path:
+    """Write a 16-bit linear PNG (data texture) from values in [0, 1], tagged Raw."""
+    a = np.clip(np.asarray(array01, np.float64), 0, 1)
+    a = np.round(a * 65535).astype(np.uint16)
+    return _write(path, a, "uint16", {"oiio:ColorSpace": "Raw"})
+
+
+def write_tiff16(path, array01: np.ndarray) -> Path:
+    """Write a 16-bit linear TIFF (capture frame) from values in [0, 1]."""
+    a = np.clip(np.asarray(array01, np.float64), 0, 1)
+    a = np.round(a * 65535).astype(np.uint16)
+    return _write(path, a, "uint16", {"oiio:ColorSpace": "Raw", "compression": "zip"})
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """Linear [0, 1] to sRGB-encoded [0, 1] (IEC 61966-2-1)."""
+    x = np.clip(np.asarray(linear, np.float64), 0, 1)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def write_png8(path, array01: np.ndarray, srgb: bool = True) -> Path:
+    """Write an 8-bit PNG; ``srgb=True`` encodes linear values to sRGB (previews, baseColor)."""
+    a = srgb_encode(array01) if srgb else np.clip(np.asarray(array01, np.float64), 0, 1)
+    a = np.round(a * 255).astype(np.uint8)
+    return _write(path, a, "uint8", {"oiio:ColorSpace": "sRGB" if srgb else "Raw"})
