@@ -1,0 +1,138 @@
+"""Gating pictures (the paper's figures): expert map, per-expert mean lumitexels, gate histogram.
+
+Drawn with numpy and written as PNG through OpenImageIO (no plotting library at
+runtime); the numbers behind each picture go to ``viz/gating.json``.
+
+Unfolded LED layout (:func:`unfold_leds`): the top panel in the centre, seen from
+above with +y up and +x right (the texture orientation); each wall folded out flat
+around it, its top row (largest z) against the top panel's edge.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .io.images import write_png8
+
+
+def palette(n: int) -> np.ndarray:
+    """(n, 3) distinct linear-RGB colours (golden-angle hues, HSV s=0.75 v=0.95), index 0 first."""
+    h = (np.arange(n) * 0.618033988749895) % 1.0
+    s, v = 0.75, 0.95
+    i = np.floor(h * 6).astype(int) % 6
+    f = h * 6 - np.floor(h * 6)
+    p, q, t = np.full(n, v * (1 - s)), v * (1 - f * s), v * (1 - (1 - f) * s)
+    vv = np.full(n, v)
+    choices = [(vv, t, p), (q, vv, p), (p, vv, t), (p, q, vv), (t, p, vv), (vv, p, q)]
+    out = np.zeros((n, 3))
+    for k, (r, g, b) in enumerate(choices):
+        m = i == k
+        out[m] = np.stack([r[m], g[m], b[m]], 1)
+    return out ** 2.2  # write_png8 sRGB-encodes, so store linear values
+
+
+def expert_picture(expert: np.ndarray, mask: np.ndarray, n_experts: int, gate: np.ndarray | None = None) -> np.ndarray:
+    """(R, R, 3) colour-coded expert index; darker where the gate is less confident; black outside the mask."""
+    pal = palette(max(n_experts, 1))
+    img = pal[np.clip(expert, 0, n_experts - 1)]
+    if gate is not None:
+        img = img * (0.35 + 0.65 * np.clip(gate, 0, 1))[..., None]
+    return img * mask[..., None]
+
+
+def unfold_leds(panel_rc: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Lay per-LED ``values`` (L,) out on the unfolded box: (H, W) with NaN between panels."""
+    top = panel_rc[:, 0] == 0
+    n = int(panel_rc[top, 2].max()) + 1  # LEDs along a panel edge
+    sides = panel_rc[~top]
+    rows = int(sides[:, 1].max()) + 1 if sides.size else 0
+    H = W = n + 2 * rows
+    img = np.full((H, W), np.nan)
+    p, r, c = panel_rc[:, 0], panel_rc[:, 1], panel_rc[:, 2]
+    ii = np.empty(len(p), int)
+    jj = np.empty(len(p), int)
+    m = p == 0
+    ii[m], jj[m] = rows + r[m], rows + c[m]
+    m = p == 3  # wall +y, above the top panel
+    ii[m], jj[m] = rows - 1 - r[m], rows + c[m]
+    m = p == 4  # wall -y, below
+    ii[m], jj[m] = rows + n + r[m], rows + c[m]
+    m = p == 1  # wall +x, right; its columns run along +y (image up)
+    ii[m], jj[m] = rows + (n - 1 - c[m]), rows + n + r[m]
+    m = p == 2  # wall -x, left
+    ii[m], jj[m] = rows + (n - 1 - c[m]), rows - 1 - r[m]
+    img[ii, jj] = values
+    return img
+
+
+def _colormap(x01: np.ndarray) -> np.ndarray:
+    """A perceptual dark-blue -> yellow ramp (linear RGB), NaN -> dark gray."""
+    stops = np.array([[0.02, 0.02, 0.10], [0.10, 0.15, 0.55], [0.15, 0.55, 0.55], [0.55, 0.80, 0.25], [1.0, 0.95, 0.30]])
+    x = np.clip(np.nan_to_num(x01, nan=0.0), 0, 1) * (len(stops) - 1)
+    i = np.minimum(x.astype(int), len(stops) - 2)
+    f = (x - i)[..., None]
+    out = stops[i] * (1 - f) + stops[i + 1] * f
+    out[np.isnan(x01)] = 0.15
+    return out ** 2.2
+
+
+def lumitexel_grid(panel_rc: np.ndarray, lumitexels: np.ndarray, counts: np.ndarray, scale: int = 2, columns: int = 8) -> np.ndarray:
+    """Per-expert mean specular lumitexels, log-scaled, tiled on the unfolded layout: (H, W, 3).
+
+    Experts that received no texel are drawn as a flat dark tile.
+    """
+    n = lumitexels.shape[0]
+    tiles = []
+    logv = np.log1p(np.maximum(lumitexels, 0))
+    for e in range(n):
+        u = unfold_leds(panel_rc, logv[e])
+        top = np.nanmax(u) if counts[e] > 0 else 0
+        t = _colormap(u / top) if top > 0 else np.where(np.isnan(u)[..., None], 0.15 ** 2.2, 0.02)
+        t = np.repeat(np.repeat(t, scale, 0), scale, 1)
+        tiles.append(np.pad(t, ((2, 2), (2, 2), (0, 0)), constant_values=1.0))
+    columns = min(columns, n)
+    rows = -(-n // columns)
+    th, tw = tiles[0].shape[:2]
+    grid = np.ones((rows * th, columns * tw, 3))
+    for e, t in enumerate(tiles):
+        r, c = divmod(e, columns)
+        grid[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = t
+    return grid
+
+
+def histogram_picture(gate: np.ndarray, bins: int = 50, width: int = 500, height: int = 250) -> tuple[np.ndarray, dict]:
+    """Bar chart of the chosen expert's probability over [0, 1]: image (H, W, 3) and its data."""
+    counts, edges = np.histogram(np.clip(gate, 0, 1), bins=bins, range=(0, 1))
+    img = np.ones((height, width, 3))
+    top = max(counts.max(), 1)
+    bw = width // bins
+    for k, c in enumerate(counts):
+        h = int(round((height - 10) * c / top))
+        img[height - h:, k * bw + 1:(k + 1) * bw - 1] = (0.1, 0.25, 0.6)
+    img[-1, :] = 0
+    return img, {"bin_edges": edges.tolist(), "counts": counts.tolist()}
+
+
+def write_gating_pictures(out_dir, device, expert, gate, mask, n_experts, expert_lumitexel_sum, expert_counts) -> dict:
+    """Write ``viz/experts.png``, ``viz/expert_lumitexels.png``, ``viz/gate_histogram.png`` and ``viz/gating.json``."""
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    write_png8(d / "experts.png", expert_picture(expert, mask, n_experts, gate))
+    counts = np.asarray(expert_counts)
+    means = expert_lumitexel_sum / np.maximum(counts, 1)[:, None]
+    write_png8(d / "expert_lumitexels.png", lumitexel_grid(device.led_panel_rc, means, counts))
+    g = gate[mask]
+    img, hist = histogram_picture(g if g.size else np.zeros(1))
+    write_png8(d / "gate_histogram.png", img)
+    info = {
+        "n_experts": int(n_experts),
+        "texels_per_expert": counts.astype(int).tolist(),
+        "gate_histogram": hist,
+        "gate_mean": float(g.mean()) if g.size else None,
+        "palette_linear_rgb": palette(n_experts).round(4).tolist(),
+    }
+    (d / "gating.json").write_text(json.dumps(info, indent=1) + "\n")
+    return info
