@@ -20,6 +20,7 @@ from ..errors import SvbrdfError
 
 COMMAND_MODULES = [
     "info",
+    "reconstruct",
 ]
 
 

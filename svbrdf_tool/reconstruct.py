@@ -1,0 +1,277 @@
+"""Reconstruction: scan folder -> measurements -> gated inference -> GGX fit -> SVBRDF.
+
+The library entry point is :func:`reconstruct`; :func:`reconstruct_to_folder`
+also writes the output folder of DESIGN.md section 4 (maps, previews, viz,
+materials, report.json) atomically.  The CLI command ``svbrdf-tool
+reconstruct`` calls the latter.
+
+Memory is bounded by the chunk: decoded lumitexels exist for one chunk of
+texels at a time (``chunk`` rows x 12,288 LEDs x 4 bytes, 0.8 GB at 16,384), the
+fitted parameters for all texels (a few floats each).
+
+Thread safety: one call per thread is safe; each call opens its own inference
+session and process pool.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._version import __version__
+from .errors import InputError
+from .svbrdf import SVBRDF
+
+DEFAULT_MODEL_ENV = "SVBRDF_TOOL_MODEL"
+
+
+def default_model_dir() -> Path:
+    """The model used when none is given: ``$SVBRDF_TOOL_MODEL``, else the repository's ``models/default``."""
+    env = os.environ.get(DEFAULT_MODEL_ENV)
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[1] / "models" / "default"
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """Settings of one reconstruction (recorded in report.json)."""
+
+    resolution: int = 1024
+    """Texture resolution R (texels per side)."""
+    chunk: int = 16384
+    """Texels per inference/fitting chunk; bounds memory."""
+    workers: int = 2
+    """Fitting processes (one thread each)."""
+    threads: int = 2
+    """ONNX Runtime intra-op threads."""
+
+
+@dataclass
+class Timer:
+    stages: dict = field(default_factory=dict)
+
+    def add(self, name: str, seconds: float) -> None:
+        self.stages[name] = round(self.stages.get(name, 0.0) + seconds, 4)
+
+
+def _neutral_maps(R: int):
+    n = np.zeros((R * R, 3), np.float32)
+    n[:, 2] = 1
+    t = np.zeros((R * R, 3), np.float32)
+    t[:, 0] = 1
+    return n, t
+
+
+def reconstruct(
+    scan_dir,
+    model=None,
+    resolution: int = 1024,
+    patterns=None,
+    chunk: int = 16384,
+    workers: int = 2,
+    threads: int = 2,
+    progress: bool = True,
+    _collect: dict | None = None,
+) -> SVBRDF:
+    """Reconstruct the SVBRDF of a scan folder.
+
+    Parameters
+    ----------
+    scan_dir : path
+        A scan folder (``scan.json``, frames; DESIGN.md section 4).
+    model : path or None
+        A model package folder (``model.onnx`` + ``card.json``); default
+        :func:`default_model_dir`.  Its device fingerprint and patterns hash must
+        match the scan's.
+    resolution : int
+        Texels per side of the output maps.
+    patterns : path or None
+        A patterns ``.npy`` whose hash must match the scan's and the model's.
+    chunk, workers, threads : int
+        Texels per chunk, fitting processes, inference threads.
+
+    Returns
+    -------
+    SVBRDF
+        Maps at ``resolution``; ``expert``/``gate`` set; ``meta`` holds a report.
+    """
+    from .capture import ingest
+    from .fitting import fit_lumitexels
+    from .inference import load_model
+    from .physics import Rig
+
+    if not isinstance(resolution, (int, np.integer)) or not 8 <= resolution <= 8192:
+        raise InputError(f"resolution must be an integer in [8, 8192], got {resolution}")
+    if chunk < 1 or workers < 1 or threads < 1:
+        raise InputError("chunk, workers and threads must be >= 1")
+    cfg = ReconstructConfig(resolution=int(resolution), chunk=int(chunk), workers=int(workers), threads=int(threads))
+    timer = Timer()
+    t_all = time.perf_counter()
+
+    model_dir = Path(model) if model is not None else default_model_dir()
+    t0 = time.perf_counter()
+    net = load_model(model_dir, threads=cfg.threads)
+    timer.add("load_model", time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
+    meas = ingest(scan_dir, resolution=cfg.resolution, patterns=patterns, progress=progress)
+    timer.add("ingest", time.perf_counter() - t0)
+    device = meas.device
+    net.check(device, meas.patterns_sha256, source=Path(scan_dir))
+
+    R = cfg.resolution
+    mask = np.asarray(meas.mask, bool)
+    valid = np.flatnonzero(mask.ravel())
+    rgb = meas.rgb
+    positions = meas.positions_mm
+    if rgb.shape[0] == R * R:  # full grid given: keep the valid texels
+        rgb, positions = rgb[valid], positions[valid]
+    n_valid = valid.size
+    if n_valid == 0:
+        raise InputError("no texel of the sample is seen by the camera", Path(scan_dir) / "scan.json")
+
+    rig = Rig.from_device(device)
+    patterns_arr = np.asarray(meas.patterns, np.float32)
+    n_experts = int(net.card.get("n_experts", 1))
+
+    normal, tangent = _neutral_maps(R)
+    rough = np.full((R * R, 2), 0.5, np.float32)
+    rho_d = np.zeros((R * R, 3), np.float32)
+    rho_s = np.zeros((R * R, 3), np.float32)
+    expert = np.zeros(R * R, np.int32)
+    gate = np.zeros(R * R, np.float32)
+    cost = np.zeros(R * R, np.float32)
+    lum_sum = np.zeros((n_experts, device.n_leds), np.float64)
+    counts = np.zeros(n_experts, np.int64)
+
+    from .progress import Progress
+
+    gray = rgb.mean(axis=-1)
+    with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar:
+        for start in range(0, n_valid, cfg.chunk):
+            sl = slice(start, min(start + cfg.chunk, n_valid))
+            idx = valid[sl]
+            t0 = time.perf_counter()
+            out = net.run(gray[sl], positions_mm=positions[sl], chunk=cfg.chunk, progress=False)
+            timer.add("inference", time.perf_counter() - t0)
+            e = out["expert"].astype(np.int64)
+            np.add.at(counts, e, 1)
+            # per-expert lumitexel sums for the gating picture (a sort keeps it one pass)
+            order = np.argsort(e, kind="stable")
+            bounds = np.searchsorted(e[order], np.arange(n_experts + 1))
+            for k in range(n_experts):
+                rows = order[bounds[k]:bounds[k + 1]]
+                if rows.size:
+                    lum_sum[k] += out["specular"][rows].sum(axis=0, dtype=np.float64)
+            t0 = time.perf_counter()
+            fit = fit_lumitexels(
+                rig, positions[sl], out["diffuse"], out["specular"], rgb[sl], patterns_arr, workers=cfg.workers
+            )
+            timer.add("fitting", time.perf_counter() - t0)
+            normal[idx] = fit.normal
+            tangent[idx] = fit.tangent
+            rough[idx, 0] = fit.ax
+            rough[idx, 1] = fit.ay
+            rho_d[idx] = fit.rho_d_rgb
+            rho_s[idx] = fit.rho_s_rgb
+            expert[idx] = e
+            gate[idx] = out["gate"]
+            if getattr(fit, "cost", None) is not None:
+                cost[idx] = fit.cost
+            bar.update(idx.size)
+
+    shape3 = (R, R, 3)
+    svbrdf = SVBRDF(
+        diffuse_albedo=rho_d.reshape(shape3),
+        specular_albedo=rho_s.reshape(shape3),
+        normal=normal.reshape(shape3),
+        tangent=tangent.reshape(shape3),
+        roughness=rough.reshape(R, R, 2),
+        mask=mask,
+        expert=expert.reshape(R, R),
+        gate=gate.reshape(R, R),
+        sample_size_mm=np.asarray(device.sample_size_mm, float),
+    )
+    timer.add("total", time.perf_counter() - t_all)
+    m = mask
+    report = {
+        "format": "svbrdf-tool/report",
+        "version": 1,
+        "svbrdf_tool_version": __version__,
+        "inputs": {
+            "scan": str(Path(scan_dir).resolve()),
+            "device": device.name,
+            "device_fingerprint": device.fingerprint,
+            "patterns_sha256": meas.patterns_sha256,
+            "n_patterns": int(patterns_arr.shape[0]),
+        },
+        "model": {"path": str(model_dir.resolve()), **{k: net.card.get(k) for k in ("name", "n_experts", "n_patterns", "seed")}},
+        "config": cfg.__dict__,
+        "timings_s": timer.stages,
+        "statistics": {
+            "texels": R * R,
+            "valid_texels": int(n_valid),
+            "texels_per_expert": counts.tolist(),
+            "gate_mean": float(gate.reshape(R, R)[m].mean()),
+            "roughness_median": [float(np.median(rough[valid, 0])), float(np.median(rough[valid, 1]))],
+            "diffuse_albedo_mean": rho_d[valid].mean(0).round(5).tolist(),
+            "specular_albedo_mean": rho_s[valid].mean(0).round(5).tolist(),
+            "fit_cost_median": float(np.median(cost[valid])),
+        },
+        "warnings": list(getattr(meas, "warnings", [])),
+        "machine": {"python": platform.python_version(), "cpu_count": os.cpu_count()},
+    }
+    svbrdf.meta = {"report": report}
+    if _collect is not None:
+        _collect.update(device=device, lum_sum=lum_sum, counts=counts, n_experts=n_experts)
+    return svbrdf
+
+
+def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True, overwrite: bool = False, **kwargs) -> Path:
+    """Run :func:`reconstruct` and write the whole output folder atomically.
+
+    Writes ``maps/``, ``previews/``, ``viz/`` (gating pictures), ``material.gltf``
+    (+ textures) and ``material.usda`` when ``materials``, and ``report.json``.
+    Returns the output folder.
+    """
+    from .outdir import atomic_output_dir, write_json
+    from .viz import write_gating_pictures
+
+    collect: dict = {}
+    with atomic_output_dir(out_dir, overwrite=overwrite) as tmp:
+        svbrdf = reconstruct(scan_dir, model=model, _collect=collect, **kwargs)
+        report = svbrdf.meta.pop("report")
+        svbrdf.meta = {"device_fingerprint": report["inputs"]["device_fingerprint"], "source": "reconstruct"}
+        t0 = time.perf_counter()
+        svbrdf.save(tmp)
+        report["timings_s"]["write_maps"] = round(time.perf_counter() - t0, 4)
+        t0 = time.perf_counter()
+        write_gating_pictures(
+            tmp / "viz", collect["device"], svbrdf.expert, svbrdf.gate, svbrdf.mask,
+            collect["n_experts"], collect["lum_sum"], collect["counts"],
+        )
+        report["timings_s"]["write_viz"] = round(time.perf_counter() - t0, 4)
+        if materials:
+            t0 = time.perf_counter()
+            report["materials"] = write_materials(svbrdf, tmp)
+            report["timings_s"]["write_materials"] = round(time.perf_counter() - t0, 4)
+        report["outputs"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) + ["report.json"]
+        write_json(tmp / "report.json", report)
+    return Path(out_dir)
+
+
+def write_materials(svbrdf: SVBRDF, directory: Path) -> list[str]:
+    """glTF and USD materials of ``svbrdf`` into ``directory``; returns the files written."""
+    from .outputs.gltf import write_gltf
+    from .outputs.usd import write_usd
+
+    written = []
+    written.append(str(write_gltf(svbrdf, Path(directory) / "material.gltf")))
+    written.append(str(write_usd(svbrdf, Path(directory) / "material.usda")))
+    return [os.path.relpath(w, directory) for w in written]
