@@ -68,6 +68,46 @@ def _neutral_maps(R: int):
     return n, t
 
 
+class ChunkProcessor:
+    """Inference + GGX fit of one chunk of texels; the unit of work of every executor.
+
+    Holds an inference session (``net``) and the device rig, so an executor can
+    keep one per worker (a Ray actor, a thread) and feed it chunks.
+    """
+
+    def __init__(self, net, rig, patterns, n_experts: int, workers: int = 1):
+        self.net, self.rig, self.patterns = net, rig, np.asarray(patterns, np.float32)
+        self.n_experts, self.workers = int(n_experts), int(workers)
+
+    def __call__(self, gray, positions_mm, rgb) -> dict:
+        from .fitting import fit_lumitexels
+
+        t0 = time.perf_counter()
+        out = self.net.run(gray, positions_mm=positions_mm, chunk=max(len(gray), 1), progress=False)
+        t1 = time.perf_counter()
+        e = out["expert"].astype(np.int64)
+        counts = np.bincount(e, minlength=self.n_experts)
+        lum_sum = np.zeros((self.n_experts, out["specular"].shape[1]), np.float64)
+        order = np.argsort(e, kind="stable")  # per-expert lumitexel sums for the gating picture
+        bounds = np.searchsorted(e[order], np.arange(self.n_experts + 1))
+        for k in range(self.n_experts):
+            rows = order[bounds[k]:bounds[k + 1]]
+            if rows.size:
+                lum_sum[k] = out["specular"][rows].sum(axis=0, dtype=np.float64)
+        fit = fit_lumitexels(self.rig, positions_mm, out["diffuse"], out["specular"], rgb, self.patterns, workers=self.workers)
+        t2 = time.perf_counter()
+        cost = getattr(fit, "cost", None)
+        return {
+            "normal": fit.normal, "tangent": fit.tangent,
+            "roughness": np.stack([fit.ax, fit.ay], -1),
+            "rho_d": fit.rho_d_rgb, "rho_s": fit.rho_s_rgb,
+            "expert": e.astype(np.int32), "gate": out["gate"],
+            "cost": np.zeros(len(gray), np.float32) if cost is None else cost,
+            "counts": counts, "lum_sum": lum_sum,
+            "timings": {"inference": t1 - t0, "fitting": t2 - t1},
+        }
+
+
 def reconstruct(
     scan_dir,
     model=None,
@@ -102,7 +142,6 @@ def reconstruct(
         Maps at ``resolution``; ``expert``/``gate`` set; ``meta`` holds a report.
     """
     from .capture import ingest
-    from .fitting import fit_lumitexels
     from .inference import load_model
     from .physics import Rig
 
@@ -153,37 +192,24 @@ def reconstruct(
     from .progress import Progress
 
     gray = rgb.mean(axis=-1)
+    processor = ChunkProcessor(net, rig, patterns_arr, n_experts, workers=cfg.workers)
     with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar:
         for start in range(0, n_valid, cfg.chunk):
             sl = slice(start, min(start + cfg.chunk, n_valid))
             idx = valid[sl]
-            t0 = time.perf_counter()
-            out = net.run(gray[sl], positions_mm=positions[sl], chunk=cfg.chunk, progress=False)
-            timer.add("inference", time.perf_counter() - t0)
-            e = out["expert"].astype(np.int64)
-            np.add.at(counts, e, 1)
-            # per-expert lumitexel sums for the gating picture (a sort keeps it one pass)
-            order = np.argsort(e, kind="stable")
-            bounds = np.searchsorted(e[order], np.arange(n_experts + 1))
-            for k in range(n_experts):
-                rows = order[bounds[k]:bounds[k + 1]]
-                if rows.size:
-                    lum_sum[k] += out["specular"][rows].sum(axis=0, dtype=np.float64)
-            t0 = time.perf_counter()
-            fit = fit_lumitexels(
-                rig, positions[sl], out["diffuse"], out["specular"], rgb[sl], patterns_arr, workers=cfg.workers
-            )
-            timer.add("fitting", time.perf_counter() - t0)
-            normal[idx] = fit.normal
-            tangent[idx] = fit.tangent
-            rough[idx, 0] = fit.ax
-            rough[idx, 1] = fit.ay
-            rho_d[idx] = fit.rho_d_rgb
-            rho_s[idx] = fit.rho_s_rgb
-            expert[idx] = e
-            gate[idx] = out["gate"]
-            if getattr(fit, "cost", None) is not None:
-                cost[idx] = fit.cost
+            res = processor(gray[sl], positions[sl], rgb[sl])
+            for k, v in res["timings"].items():
+                timer.add(k, v)
+            normal[idx] = res["normal"]
+            tangent[idx] = res["tangent"]
+            rough[idx] = res["roughness"]
+            rho_d[idx] = res["rho_d"]
+            rho_s[idx] = res["rho_s"]
+            expert[idx] = res["expert"]
+            gate[idx] = res["gate"]
+            cost[idx] = res["cost"]
+            counts += res["counts"]
+            lum_sum += res["lum_sum"]
             bar.update(idx.size)
 
     shape3 = (R, R, 3)
