@@ -117,6 +117,8 @@ def reconstruct(
     workers: int = 2,
     threads: int = 2,
     progress: bool = True,
+    executor: str = "local",
+    address: str | None = None,
     _collect: dict | None = None,
 ) -> SVBRDF:
     """Reconstruct the SVBRDF of a scan folder.
@@ -135,6 +137,9 @@ def reconstruct(
         A patterns ``.npy`` whose hash must match the scan's and the model's.
     chunk, workers, threads : int
         Texels per chunk, fitting processes, inference threads.
+    executor : "local" or "ray"
+        ``ray`` processes the chunks on Ray actors (:mod:`svbrdf_tool.dist`),
+        connecting to ``address`` or starting a local instance.
 
     Returns
     -------
@@ -192,12 +197,20 @@ def reconstruct(
     from .progress import Progress
 
     gray = rgb.mean(axis=-1)
-    processor = ChunkProcessor(net, rig, patterns_arr, n_experts, workers=cfg.workers)
+    slices = [slice(s, min(s + cfg.chunk, n_valid)) for s in range(0, n_valid, cfg.chunk)]
+    if executor == "local":
+        processor = ChunkProcessor(net, rig, patterns_arr, n_experts, workers=cfg.workers)
+        results = (processor(gray[sl], positions[sl], rgb[sl]) for sl in slices)
+    elif executor == "ray":
+        from .dist import run_chunks
+
+        chunks = ((gray[sl], positions[sl], rgb[sl]) for sl in slices)
+        results = run_chunks(model_dir, device, patterns_arr, n_experts, chunks, address=address, threads=1)
+    else:
+        raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
     with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar:
-        for start in range(0, n_valid, cfg.chunk):
-            sl = slice(start, min(start + cfg.chunk, n_valid))
+        for sl, res in zip(slices, results):
             idx = valid[sl]
-            res = processor(gray[sl], positions[sl], rgb[sl])
             for k, v in res["timings"].items():
                 timer.add(k, v)
             normal[idx] = res["normal"]

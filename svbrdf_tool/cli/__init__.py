@@ -21,6 +21,7 @@ from ..errors import SvbrdfError
 COMMAND_MODULES = [
     "info",
     "reconstruct",
+    "batch",
 ]
 
 

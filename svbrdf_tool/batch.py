@@ -1,0 +1,163 @@
+"""Batch reconstruction of many scans: resumable, failure-isolated, with a summary.
+
+Each scan ``SCAN`` gets ``OUT_ROOT/<name of SCAN>`` (a suffix ``-2``, ``-3`` ...
+where names repeat).  A scan whose output folder holds a complete
+``report.json`` (every file it lists exists) is skipped; an interrupted one left
+no folder in place (outputs are written atomically) and is redone from scratch.
+One failing scan is recorded with its one-line error and the others go on.
+The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from .errors import InputError, SvbrdfError
+
+SUMMARY_FILE = "batch-summary.json"
+
+
+@dataclass
+class BatchItem:
+    """Outcome of one scan: ``status`` is ``done``, ``skipped`` or ``failed``."""
+
+    scan: str
+    out: str
+    status: str
+    seconds: float = 0.0
+    error: str | None = None
+
+
+def is_complete(out_dir: Path) -> bool:
+    """True when ``out_dir/report.json`` parses and every output it lists exists."""
+    report = Path(out_dir) / "report.json"
+    try:
+        doc = json.loads(report.read_text())
+    except (OSError, ValueError):
+        return False
+    outputs = doc.get("outputs") if isinstance(doc, dict) else None
+    if doc.get("format") != "svbrdf-tool/report" or not isinstance(outputs, list):
+        return False
+    return all((Path(out_dir) / p).is_file() for p in outputs)
+
+
+def output_names(scans) -> list[str]:
+    """Output folder names: each scan folder's name, made unique with -2, -3, ..."""
+    seen: dict[str, int] = {}
+    names = []
+    for s in scans:
+        base = Path(s).resolve().name or "scan"
+        k = seen.get(base, 0) + 1
+        seen[base] = k
+        names.append(base if k == 1 else f"{base}-{k}")
+    return names
+
+
+def _clean_leftovers(out_root: Path) -> None:
+    for p in out_root.glob(".*.tmp-*"):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def _run_one(scan: str, out: str, kwargs: dict) -> BatchItem:
+    from .reconstruct import reconstruct_to_folder
+
+    t0 = time.perf_counter()
+    try:
+        reconstruct_to_folder(scan, out, overwrite=False, **kwargs)
+    except SvbrdfError as e:
+        return BatchItem(scan, out, "failed", round(time.perf_counter() - t0, 3), str(e))
+    except MemoryError:
+        return BatchItem(scan, out, "failed", round(time.perf_counter() - t0, 3), "out of memory")
+    except Exception as e:  # isolate internal errors of one scan too
+        return BatchItem(scan, out, "failed", round(time.perf_counter() - t0, 3), f"internal error: {type(e).__name__}: {e}")
+    return BatchItem(scan, out, "done", round(time.perf_counter() - t0, 3))
+
+
+def batch(
+    scans,
+    out_root,
+    model=None,
+    jobs: int = 1,
+    executor: str = "local",
+    address: str | None = None,
+    progress: bool = True,
+    log=print,
+    **reconstruct_kwargs,
+) -> list[BatchItem]:
+    """Reconstruct every scan of ``scans`` into ``out_root``; returns one :class:`BatchItem` per scan.
+
+    Parameters
+    ----------
+    jobs : int
+        Scans reconstructed at once by the local executor (processes; each then
+        fits with one worker unless ``workers`` is given).
+    executor : "local" or "ray"
+        ``ray`` sends tiles of texels of each scan to Ray actors that hold the
+        ONNX session (see :mod:`svbrdf_tool.dist`); ``address`` names the cluster.
+    reconstruct_kwargs
+        Passed to :func:`svbrdf_tool.reconstruct.reconstruct` (resolution, chunk, ...).
+    """
+    scans = [str(s) for s in scans]
+    if not scans:
+        raise InputError("no scan folders given")
+    if executor not in ("local", "ray"):
+        raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    _clean_leftovers(out_root)
+    outs = [str(out_root / n) for n in output_names(scans)]
+    items: list[BatchItem | None] = [None] * len(scans)
+    todo = []
+    for i, (s, o) in enumerate(zip(scans, outs)):
+        if is_complete(Path(o)):
+            items[i] = BatchItem(s, o, "skipped")
+        else:
+            if Path(o).exists():  # an incomplete folder of ours: redo from scratch
+                shutil.rmtree(o, ignore_errors=True)
+            todo.append(i)
+    kwargs = dict(reconstruct_kwargs, model=model, progress=progress and jobs == 1)
+    if executor == "ray":
+        kwargs.update(executor="ray", address=address)
+    if jobs > 1 and executor == "local" and len(todo) > 1:
+        kwargs.setdefault("workers", 1)
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {pool.submit(_run_one, scans[i], outs[i], kwargs): i for i in todo}
+            for f in as_completed(futures):
+                i = futures[f]
+                items[i] = f.result()
+                log(_line(items[i]))
+    else:
+        for i in todo:
+            items[i] = _run_one(scans[i], outs[i], kwargs)
+            log(_line(items[i]))
+    result = [it for it in items if it is not None]
+    summary = {
+        "format": "svbrdf-tool/batch-summary",
+        "version": 1,
+        "counts": {k: sum(it.status == k for it in result) for k in ("done", "skipped", "failed")},
+        "items": [asdict(it) for it in result],
+    }
+    (out_root / SUMMARY_FILE).write_text(json.dumps(summary, indent=1) + "\n")
+    return result
+
+
+def _line(it: BatchItem) -> str:
+    msg = f"{it.status:<8} {it.scan} -> {it.out} ({it.seconds:.1f} s)"
+    return msg + (f": {it.error}" if it.error else "")
+
+
+def summary_table(items: list[BatchItem]) -> str:
+    """A plain-text table of the batch outcome."""
+    w = max([len(Path(it.scan).name) for it in items] + [4])
+    rows = [f"{'scan':<{w}}  {'status':<8} {'seconds':>8}  error", "-" * (w + 30)]
+    for it in items:
+        rows.append(f"{Path(it.scan).name:<{w}}  {it.status:<8} {it.seconds:>8.1f}  {it.error or ''}")
+    n = {k: sum(it.status == k for it in items) for k in ("done", "skipped", "failed")}
+    rows.append(f"{n['done']} done, {n['skipped']} skipped, {n['failed']} failed")
+    return "\n".join(rows)

@@ -1,0 +1,42 @@
+"""``svbrdf-tool batch``: reconstruct many scans, resumable, one output folder each."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+
+@click.command("batch")
+@click.argument("scans", nargs=-1, required=True, type=click.Path(file_okay=False))
+@click.option("-o", "--out", "out_root", required=True, type=click.Path(file_okay=False), help="Folder that receives one output folder per scan.")
+@click.option("--model", type=click.Path(file_okay=False), help="Model package folder (default: models/default).")
+@click.option("--jobs", default=1, show_default=True, type=click.IntRange(1, 256), help="Scans at once (local executor).")
+@click.option("--workers", default=None, type=click.IntRange(1, 256), help="Fitting processes per scan (default 2, or 1 with --jobs > 1).")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--address", default=None, help="Ray cluster address (HOST:PORT); default: a local Ray instance.")
+@click.option("--resolution", default=1024, show_default=True, type=click.IntRange(8, 8192))
+@click.option("--chunk", default=16384, show_default=True, type=click.IntRange(1))
+@click.option("--json", "json_out", is_flag=True, help="Print the summary as JSON instead of a table.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
+def command(scans, out_root, model, jobs, workers, executor, address, resolution, chunk, json_out, quiet):
+    """Reconstruct every SCAN folder into OUT/<scan name>.
+
+    Finished scans (complete report.json) are skipped; a failing scan is reported
+    and the others go on. Exit status 1 if any scan failed.
+    """
+    import json
+    from dataclasses import asdict
+
+    from ..batch import batch, summary_table
+
+    kwargs = dict(resolution=resolution, chunk=chunk)
+    if workers is not None:
+        kwargs["workers"] = workers
+    items = batch(
+        scans, out_root, model=model, jobs=jobs, executor=executor, address=address, progress=not quiet,
+        log=lambda m: click.echo(m, err=True), **kwargs,
+    )
+    click.echo(json.dumps([asdict(i) for i in items], indent=1) if json_out else summary_table(items))
+    if any(i.status == "failed" for i in items):
+        sys.exit(1)

@@ -1,0 +1,81 @@
+"""Scale-out on Ray (optional extra ``dist``): tiles of texels as tasks on actors.
+
+Each actor holds one ONNX Runtime session and the device rig (a
+:class:`~svbrdf_tool.reconstruct.ChunkProcessor`) and processes chunks of
+texels (inference + GGX fit); results come back in order and are assembled into
+the same maps as the local executor.  The chunking is the same as the local
+executor's, and the fit of a texel does not depend on the other texels of its
+chunk, so both executors produce the same maps (tested).
+
+Cluster use: start Ray on the machines (``ray start --head`` on one,
+``ray start --address HEAD:6379`` on the others), make the model folder and the
+scans readable at the same paths on every node (shared storage), then
+``svbrdf-tool batch --executor ray --address HEAD:6379 ...``.  Without
+``--address`` a local Ray instance is started on this machine.  Where the
+cluster has GPUs, actors ask for one GPU each and ONNX Runtime uses CUDA.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .errors import InputError
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError:
+        raise InputError("the ray executor needs Ray: pip install 'svbrdf-tool[dist]'") from None
+    return ray
+
+
+def init_ray(address: str | None = None):
+    """Connect to ``address`` or start a local Ray instance (once per process)."""
+    ray = _ray()
+    if not ray.is_initialized():
+        kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+        if address:
+            ray.init(address=address, **kwargs)
+        else:
+            ray.init(num_cpus=os.cpu_count() or 1, **kwargs)
+    return ray
+
+
+def _actor_class(ray):
+    @ray.remote
+    class ChunkActor:
+        def __init__(self, model_dir, device, patterns, n_experts, threads):
+            from .inference import load_model
+            from .physics import Rig
+            from .reconstruct import ChunkProcessor
+
+            net = load_model(model_dir, threads=threads)
+            self.proc = ChunkProcessor(net, Rig.from_device(device), patterns, n_experts, workers=1)
+
+        def process(self, gray, positions_mm, rgb):
+            return self.proc(gray, positions_mm, rgb)
+
+    return ChunkActor
+
+
+def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, actors=None, threads=1):
+    """Process ``chunks`` (an iterable of ``(gray, positions_mm, rgb)``) on Ray actors; yields results in order."""
+    ray = init_ray(address)
+    resources = ray.cluster_resources()
+    gpus = int(resources.get("GPU", 0))
+    n = actors or max(1, int(resources.get("CPU", 1)) // max(threads, 1))
+    Actor = _actor_class(ray)
+    opts = {"num_cpus": threads}
+    if gpus:
+        opts["num_gpus"] = max(gpus / n, 0.01)
+    pool = [Actor.options(**opts).remote(str(model_dir), device, np.asarray(patterns), n_experts, threads) for _ in range(n)]
+    from ray.util import ActorPool
+
+    try:
+        yield from ActorPool(pool).map(lambda a, c: a.process.remote(*c), chunks)
+    finally:
+        for a in pool:
+            ray.kill(a)
