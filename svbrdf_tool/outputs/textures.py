@@ -1,0 +1,294 @@
+"""The texture set shared by the glTF and USD writers, and its exact inverse.
+
+An :class:`~svbrdf_tool.svbrdf.SVBRDF` (DESIGN.md section 4) is encoded into the
+glTF 2.0 metallic-roughness model with ``KHR_materials_anisotropy`` and
+``KHR_materials_specular`` (see ``docs/materials.md`` for what is and is not
+preserved).  Per texel, with ``a_min = min(ax, ay)`` and ``a_max = max(ax, ay)``:
+
+    roughness r  = sqrt(a_min)                              (metallicRoughness G)
+    strength  s  = sqrt((a_max - a_min) / (1 - a_min))      (anisotropy B)
+    direction d  = the axis of a_max, in the quad's tangent plane (anisotropy RG)
+
+so that glTF's ``alpha_t = mix(r^2, 1, s^2) = a_max`` along ``d`` and
+``alpha_b = r^2 = a_min`` across it (KHR_materials_anisotropy).
+
+Frames.  The quad's tangent frame is the flat sample's ``(t0, b0, n0) = (+x, +y,
++z)`` of the device frame (DESIGN.md section 2), so the maps' world-frame vectors
+*are* tangent-space vectors: ``x`` along +u (texture columns), ``y`` towards
+texture row 0 (glTF's +Y-up normal-map convention), ``z`` along the normal.
+
+Quantisation.  Data textures are 16-bit linear (value ``q / 65535``); colour
+textures (base colour, specular colour) are 8-bit sRGB, as glTF requires for
+``baseColorTexture`` and ``specularColorTexture``.
+
+Texture row 0 is texel row 0 (+y) and glTF uv (0, 0) is the image's top-left, so
+images are written without any flip; USD's ``st`` flips ``t`` instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+from ..io.images import srgb_encode
+
+Q16 = 65535  # 16-bit PNG code range
+Q8 = 255  # 8-bit PNG code range
+UNIT_TOL = 1e-2  # |v| may differ from 1 by this much (EXR float32 maps, fitting output); renormalised
+ALPHA_LIMIT = 1.0  # glTF's alpha_t = mix(r^2, 1, s^2) cannot exceed 1
+RHO_D_TOL = 1e-3  # rho_d may exceed [0, 1] by float noise only; clipped to [0, 1]
+MIN_NORMAL_Z = 1e-3  # a normal must point out of the sample (n.z > 0); glTF cannot show others
+
+
+@dataclass
+class MaterialTextures:
+    """Quantised textures of one material, ready to be written as PNG files.
+
+    All images are (R, R, C) with row 0 = texel row 0 (+y, the top of the image).
+
+    Attributes
+    ----------
+    base_color : (R, R, 3|4) uint8  sRGB-encoded rho_d; 4 channels (alpha = mask) when some
+        texels are masked out.
+    metallic_roughness : (R, R, 3) uint16  linear; R = 1 (unused), G = roughness r, B = metallic 0.
+    normal : (R, R, 3) uint16  linear; tangent-space unit normal n mapped by ``n * 0.5 + 0.5``.
+    anisotropy : (R, R, 3) uint16  linear; RG = direction of the larger alpha in [-1, 1]
+        mapped by ``d * 0.5 + 0.5``, B = strength s in [0, 1].
+    specular_color : (R, R, 3) uint8  sRGB-encoded ``rho_s / specular_color_factor``.
+    specular_color_factor : (3,) float  per-channel maximum of rho_s (0 where a channel is all 0).
+    preview_roughness : (R, R) uint16  linear isotropic roughness ``(ax ay)^(1/4)`` (alpha = the
+        geometric mean of ax and ay) for models without anisotropy (UsdPreviewSurface).
+    masked : bool  whether ``base_color`` carries an alpha mask.
+    """
+
+    base_color: np.ndarray
+    metallic_roughness: np.ndarray
+    normal: np.ndarray
+    anisotropy: np.ndarray
+    specular_color: np.ndarray
+    specular_color_factor: np.ndarray
+    preview_roughness: np.ndarray
+    masked: bool
+    stats: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- scalar maps
+def anisotropy_from_alphas(ax, ay):
+    """glTF ``(roughness, strength, x_is_larger)`` from GGX alphas (any shape).
+
+    ``roughness = sqrt(a_min)``, ``strength = sqrt((a_max - a_min) / (1 - a_min))``, both in
+    [0, 1] for alphas in (0, 1]; ``x_is_larger`` is True where ``ax >= ay`` (the anisotropy
+    direction is then the tangent, else the bitangent).
+
+    >>> r, s, x = anisotropy_from_alphas(0.04, 0.25)
+    >>> round(float(r), 6), round(float(s), 6), bool(x)
+    (0.2, 0.46875, False)
+    """
+    ax = np.asarray(ax, np.float64)
+    ay = np.asarray(ay, np.float64)
+    a_min = np.minimum(ax, ay)
+    a_max = np.maximum(ax, ay)
+    roughness = np.sqrt(a_min)
+    strength = np.sqrt(np.clip((a_max - a_min) / np.maximum(1.0 - a_min, 1e-12), 0.0, 1.0))
+    return roughness, strength, ax >= ay
+
+
+def alphas_from_anisotropy(roughness, strength):
+    """Inverse of :func:`anisotropy_from_alphas`: ``(a_min, a_max)`` (glTF's alpha_b, alpha_t).
+
+    >>> [round(float(a), 6) for a in alphas_from_anisotropy(0.2, 0.46875)]
+    [0.04, 0.25]
+    """
+    r2 = np.asarray(roughness, np.float64) ** 2
+    s2 = np.asarray(strength, np.float64) ** 2
+    return r2, r2 * (1.0 - s2) + s2
+
+
+def _q16(x01: np.ndarray) -> np.ndarray:
+    return np.round(np.clip(x01, 0.0, 1.0) * Q16).astype(np.uint16)
+
+
+def _q8_srgb(linear01: np.ndarray) -> np.ndarray:
+    return np.round(srgb_encode(linear01) * Q8).astype(np.uint8)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-30)
+
+
+# ---------------------------------------------------------------- validation
+def checked_maps(svbrdf, source=None) -> dict:
+    """Validate an SVBRDF's maps and return float64 copies with masked texels neutralised.
+
+    Checks shapes, finiteness, unit normals/tangents (within ``UNIT_TOL``, then renormalised),
+    normals pointing out of the sample, tangents not parallel to normals (re-orthogonalised
+    by Gram-Schmidt), alphas in (0, 1], rho_d in [0, 1] and rho_s >= 0.  Raises
+    :class:`InputError` naming ``source`` (the maps folder) and the problem.
+
+    Returns a dict of (R, R, ...) float64 arrays ``rho_d, rho_s, n, t, ax, ay`` and the bool
+    ``mask``; masked-out texels hold rho = 0, n = +z, t = +x, ax = ay = 1.
+    """
+    maps = {
+        "diffuse_albedo": (svbrdf.diffuse_albedo, 3),
+        "specular_albedo": (svbrdf.specular_albedo, 3),
+        "normal": (svbrdf.normal, 3),
+        "tangent": (svbrdf.tangent, 3),
+        "roughness": (svbrdf.roughness, 2),
+    }
+    res = None
+    for name, (a, c) in maps.items():
+        a = np.asarray(a)
+        if a.ndim != 3 or a.shape[0] != a.shape[1] or a.shape[2] != c:
+            raise InputError(f"{name} map has shape {a.shape}, expected (R, R, {c})", source)
+        if res is None:
+            res = a.shape[0]
+        elif a.shape[0] != res:
+            raise InputError(f"{name} map is {a.shape[0]}x{a.shape[1]}, other maps are {res}x{res}", source)
+    if res < 1:
+        raise InputError("maps are empty", source)
+    mask = np.asarray(svbrdf.mask, bool)
+    if mask.shape != (res, res):
+        raise InputError(f"mask has shape {mask.shape}, maps are {res}x{res}", source)
+    if not mask.any():
+        raise InputError("mask is empty: no valid texel to export", source)
+    size = np.asarray(svbrdf.sample_size_mm, np.float64).ravel()
+    if size.shape != (2,) or not np.all(np.isfinite(size)) or np.any(size <= 0):
+        raise InputError(f"sample_size_mm must be two positive numbers, got {size.tolist()}", source)
+
+    m3 = mask[..., None]
+    out = {}
+    for key, name in (("rho_d", "diffuse_albedo"), ("rho_s", "specular_albedo"), ("n", "normal"),
+                      ("t", "tangent"), ("alpha", "roughness")):
+        a = np.asarray(maps[name][0], np.float64)
+        if not np.all(np.isfinite(a[mask])):
+            raise InputError(f"{name} map holds NaN or Inf in valid texels", source)
+        out[key] = a
+
+    rho_d = out["rho_d"]
+    bad = mask & np.any((rho_d < -RHO_D_TOL) | (rho_d > 1 + RHO_D_TOL), axis=-1)
+    if bad.any():
+        raise InputError(f"diffuse_albedo outside [0, 1] in {int(bad.sum())} texels "
+                         f"(range {rho_d[mask].min():.4g}..{rho_d[mask].max():.4g})", source)
+    rho_s = out["rho_s"]
+    bad = mask & np.any(rho_s < -RHO_D_TOL, axis=-1)
+    if bad.any():
+        raise InputError(f"specular_albedo is negative in {int(bad.sum())} texels (min {rho_s[mask].min():.4g})", source)
+    alpha = out["alpha"]
+    bad = mask & np.any((alpha <= 0) | (alpha > ALPHA_LIMIT), axis=-1)
+    if bad.any():
+        raise InputError(f"roughness (ax, ay) outside (0, 1] in {int(bad.sum())} texels "
+                         f"(range {alpha[mask].min():.4g}..{alpha[mask].max():.4g})", source)
+
+    n = out["n"]
+    for key, name in (("n", "normal"), ("t", "tangent")):
+        length = np.linalg.norm(out[key], axis=-1)
+        bad = mask & (np.abs(length - 1) > UNIT_TOL)
+        if bad.any():
+            raise InputError(f"{name} map is not unit length in {int(bad.sum())} texels "
+                             f"(|v| {length[mask].min():.4g}..{length[mask].max():.4g})", source)
+    n = _unit(n)
+    bad = mask & (n[..., 2] < MIN_NORMAL_Z)
+    if bad.any():
+        raise InputError(f"normal points into the sample (z <= 0) in {int(bad.sum())} texels", source)
+    t = out["t"]
+    t = t - np.sum(t * n, axis=-1, keepdims=True) * n
+    tl = np.linalg.norm(t, axis=-1)
+    bad = mask & (tl < 1e-3)
+    if bad.any():
+        raise InputError(f"tangent is parallel to the normal in {int(bad.sum())} texels", source)
+    t = _unit(t)
+
+    ez = np.array([0.0, 0.0, 1.0])
+    ex = np.array([1.0, 0.0, 0.0])
+    return {
+        "rho_d": np.where(m3, np.clip(rho_d, 0.0, 1.0), 0.0),
+        "rho_s": np.where(m3, np.maximum(rho_s, 0.0), 0.0),
+        "n": np.where(m3, n, ez),
+        "t": np.where(m3, t, ex),
+        "ax": np.where(mask, alpha[..., 0], 1.0),
+        "ay": np.where(mask, alpha[..., 1], 1.0),
+        "mask": mask,
+        "sample_size_mm": size,
+    }
+
+
+# ---------------------------------------------------------------- encode / decode
+def encode_textures(svbrdf, source=None) -> MaterialTextures:
+    """Quantised texture set of ``svbrdf`` (see the module docstring for the mapping).
+
+    ``source`` names the maps folder in error messages.
+    """
+    m = checked_maps(svbrdf, source)
+    n, t = m["n"], m["t"]
+    b = np.cross(n, t)
+    roughness, strength, x_larger = anisotropy_from_alphas(m["ax"], m["ay"])
+    d3 = np.where(x_larger[..., None], t, b)  # axis of the larger alpha, perpendicular to n
+    d2 = d3[..., :2]
+    dl = np.linalg.norm(d2, axis=-1, keepdims=True)
+    # d is perpendicular to n (n.z > 0), so its projection onto the quad plane is never 0
+    # unless n is nearly horizontal; fall back to +x there (strength is meaningless then).
+    d2 = np.where(dl > 1e-9, d2 / np.maximum(dl, 1e-30), np.array([1.0, 0.0]))
+
+    res = n.shape[0]
+    one = np.ones((res, res))
+    zero = np.zeros((res, res))
+    mask = m["mask"]
+    masked = not bool(mask.all())
+
+    base = _q8_srgb(m["rho_d"])
+    if masked:
+        base = np.concatenate([base, np.where(mask, Q8, 0).astype(np.uint8)[..., None]], -1)
+
+    rho_s = m["rho_s"]
+    factor = rho_s[mask].max(axis=0) if mask.any() else np.zeros(3)
+    factor = np.asarray(factor, np.float64)
+    spec01 = np.where(factor > 0, rho_s / np.where(factor > 0, factor, 1.0), 0.0)
+
+    preview = np.sqrt(np.sqrt(m["ax"] * m["ay"]))  # alpha = sqrt(ax ay), roughness = sqrt(alpha)
+    return MaterialTextures(
+        base_color=base,
+        metallic_roughness=_q16(np.stack([one, roughness, zero], -1)),
+        normal=_q16(n * 0.5 + 0.5),
+        anisotropy=_q16(np.concatenate([d2 * 0.5 + 0.5, strength[..., None]], -1)),
+        specular_color=_q8_srgb(spec01),
+        specular_color_factor=factor,
+        preview_roughness=_q16(preview),
+        masked=masked,
+        stats={
+            "resolution": int(res),
+            "valid_texels": int(mask.sum()),
+            "alpha_range": [float(min(m["ax"][mask].min(), m["ay"][mask].min())),
+                            float(max(m["ax"][mask].max(), m["ay"][mask].max()))],
+            "specular_albedo_max": [float(v) for v in factor],
+        },
+    )
+
+
+def srgb_decode(encoded01: np.ndarray) -> np.ndarray:
+    """sRGB-encoded [0, 1] to linear [0, 1] (IEC 61966-2-1), inverse of ``srgb_encode``."""
+    c = np.asarray(encoded01, np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def decode_textures(base_color, metallic_roughness, normal, anisotropy, specular_color,
+                    specular_color_factor) -> dict:
+    """Recover SVBRDF parameters from the texture images as a glTF viewer reads them.
+
+    Arguments are the integer images (as read back from the PNG files) and the factor.
+    Returns (R, R, ...) float64 arrays: ``rho_d`` (3), ``rho_s`` (3), ``n`` (3, unit),
+    ``direction`` (3, unit axis of the larger alpha, perpendicular to ``n``; its sign is
+    that of the stored tangent or bitangent), ``a_max`` and ``a_min``.
+    """
+    rho_d = srgb_decode(np.asarray(base_color, np.float64)[..., :3] / Q8)
+    rho_s = srgb_decode(np.asarray(specular_color, np.float64)[..., :3] / Q8) * np.asarray(specular_color_factor)
+    n = _unit(np.asarray(normal, np.float64)[..., :3] / Q16 * 2.0 - 1.0)
+    an = np.asarray(anisotropy, np.float64) / Q16
+    d2 = an[..., :2] * 2.0 - 1.0
+    # lift the planar direction onto the shading plane (perpendicular to n) along z
+    dz = -(n[..., 0] * d2[..., 0] + n[..., 1] * d2[..., 1]) / n[..., 2]
+    direction = _unit(np.concatenate([d2, dz[..., None]], -1))
+    r = np.asarray(metallic_roughness, np.float64)[..., 1] / Q16
+    a_min, a_max = alphas_from_anisotropy(r, an[..., 2])
+    return {"rho_d": rho_d, "rho_s": rho_s, "n": n, "direction": direction, "a_min": a_min, "a_max": a_max}
