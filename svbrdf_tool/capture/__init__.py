@@ -11,7 +11,7 @@ The scan folder format, the merge formula and the errors are documented in
 from .hdr_merge import MergeResult, merge_bracket, merge_capture, read_frame
 from .ingest import Measurements, ingest
 from .radiometry import from_device_units, to_device_units
-from .rectify import TexelSampler, texel_sampler
+from .rectify import TexelSampler, sample_footprint, texel_sampler
 from .scan import Capture, Frame, Scan, Sensor, load_scan, resolve_inside
 
 __all__ = [
@@ -29,6 +29,7 @@ __all__ = [
     "merge_capture",
     "read_frame",
     "resolve_inside",
+    "sample_footprint",
     "texel_sampler",
     "to_device_units",
 ]

@@ -25,7 +25,7 @@ from ..patterns import load_patterns, patterns_sha256
 from ..progress import Progress
 from .hdr_merge import merge_capture, read_frame
 from .radiometry import to_device_units
-from .rectify import texel_sampler
+from .rectify import sample_footprint, texel_sampler
 from .scan import Scan, load_scan
 
 
@@ -153,7 +153,7 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
     if sampler.n_seen == 0:
         raise InputError(f"no texel of the {resolution}x{resolution} grid is seen by the camera of '{dev.name}'",
                          scan.manifest_path)
-    footprint = sampler.footprint()
+    footprint = sample_footprint(dev) | sampler.footprint()
     n_footprint = int(footprint.sum())
     seen_idx = np.flatnonzero(sampler.seen)
     timings = {"load": time.perf_counter() - t_start, "read": 0.0, "merge": 0.0, "rectify": 0.0}

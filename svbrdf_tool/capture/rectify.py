@@ -86,6 +86,31 @@ class TexelSampler:
         return fp.reshape(h, w)
 
 
+def sample_footprint(device: Device) -> np.ndarray:
+    """(H, W) bool: camera pixels whose ray (through the pixel centre) meets the sample region on z = 0.
+
+    Independent of the texture resolution; used to count saturated pixels of the
+    sample and to tell a blown-out bracket from a partly saturated one.
+    """
+    cam = device.camera
+    h, w = int(cam.height), int(cam.width)
+    W, H = (float(v) for v in device.sample_size_mm)
+    c = cam.centre_mm
+    out = np.zeros((h, w), bool)
+    u = np.arange(w, dtype=np.float64)
+    step = max(1, (1 << 20) // max(w, 1))  # rows per block: about a million rays at a time
+    for r0 in range(0, h, step):
+        v = np.arange(r0, min(r0 + step, h), dtype=np.float64)
+        uu, vv = np.meshgrid(u, v)
+        d = cam.unproject_rays(np.stack([uu, vv], -1))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -c[2] / d[..., 2]
+            x = c[0] + t * d[..., 0]
+            y = c[1] + t * d[..., 1]
+            out[r0:r0 + v.size] = (t > 0) & (np.abs(x) <= W / 2) & (np.abs(y) <= H / 2)
+    return out
+
+
 def texel_sampler(device: Device, resolution: int) -> TexelSampler:
     """Project the texel centres of an R x R grid into the device camera and precompute bilinear weights."""
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or not 1 <= resolution <= MAX_RESOLUTION:
