@@ -1,0 +1,135 @@
+"""Round trip (issue 2 item 5): render a noise-free scan, ingest it, compare with texel-centre measurements.
+
+Forward model: :mod:`svbrdf_tool.physics` (``lumitexel_basis``), rendered per camera
+pixel: the pixel's ray (``Camera.unproject_rays``) meets the sample plane z = 0 at
+``x_p``; the material is evaluated there; the RGB measurement of pattern k is
+``(rho_d,c D(x_p) + rho_s,c S(x_p)) . P_k`` per channel c (unit-albedo lumitexels
+D, S; LED intensity 1).  Frames hold those device units (identity calibration:
+camera values per second) times the exposure, as 16-bit TIFFs.  The reference
+renders the same material directly at the texel centres.
+
+Material choice: the camera samples the sample plane at ~1.2 px/mm on
+lightstage-mini (~4.9 px/mm horizontally and ~3 px/mm vertically on
+lightstage-12288, against 5.12 texels/mm at 1024^2), and ingest bilinearly
+interpolates camera pixels.  A material with detail finer than a camera pixel
+would be blurred by the camera itself, which is no fault of the ingest, so the
+test uses a *smooth* material (variations over tens of mm, roughness >= 0.15 so
+the highlights of the 40 mm-pitch LEDs spread over many pixels) and a low
+texture resolution (48^2, 0.24 texels/mm).
+
+Tolerance (issue 2): median relative error <= 1 % over the masked texels, per
+pattern and channel; the 95th percentile must stay <= 5 % (bilinear
+interpolation error of the smooth measurement field plus 16-bit quantisation).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from svbrdf_tool.capture import from_device_units, ingest
+from svbrdf_tool.device import load_device
+from svbrdf_tool.io.images import write_tiff16
+from svbrdf_tool.patterns import save_patterns
+from svbrdf_tool.physics import Rig, lumitexel_basis
+
+RES = 48
+N_PATTERNS = 4
+EXPOSURES_S = (1.0, 0.25)  # scaled below so the longer frame peaks at 0.8 of full scale
+MEDIAN_RTOL = 0.01  # issue 2: within 1 % (median)
+P95_RTOL = 0.05  # bilinear interpolation of a smooth field + 16-bit quantisation
+CHUNK = 4096  # pixels per forward-model chunk: 4096 x 768 LEDs x 3 float32 ~ 38 MB
+
+
+def smooth_material(pos_mm):
+    """A smooth anisotropic material at world points (N, 3): parameters varying over tens of mm."""
+    x, y = pos_mm[:, 0] / 100.0, pos_mm[:, 1] / 100.0  # in [-1, 1] over the sample
+    rho_d = np.stack([0.45 + 0.2 * x, 0.35 + 0.15 * y, 0.25 + 0.1 * x * y], -1)
+    rho_s = np.stack([0.8 + 0.3 * y, 0.9 - 0.2 * x, 1.0 + 0.1 * x], -1)
+    tilt = 0.15 * np.stack([np.sin(1.5 * x), np.cos(1.2 * y) - 0.5, np.ones_like(x) / 0.15], -1)
+    normal = tilt / np.linalg.norm(tilt, axis=-1, keepdims=True)
+    angle = 0.6 * x + 0.3 * y
+    tangent = np.stack([np.cos(angle), np.sin(angle), np.zeros_like(x)], -1)
+    ax = 0.25 + 0.08 * x
+    ay = 0.18 + 0.05 * y
+    return rho_d, rho_s, normal, tangent, ax, ay
+
+
+def render_rgb(rig, patterns, pos_mm):
+    """Noise-free RGB measurements (N, K, 3) in device units of the smooth material at ``pos_mm``."""
+    out = np.zeros((pos_mm.shape[0], patterns.shape[0], 3), np.float32)
+    P = patterns.astype(np.float32)
+    for s in range(0, pos_mm.shape[0], CHUNK):
+        p = pos_mm[s:s + CHUNK]
+        rho_d, rho_s, n, t, ax, ay = smooth_material(p)
+        f32 = lambda a: np.ascontiguousarray(a, np.float32)
+        diffuse, specular = lumitexel_basis(rig, f32(p), f32(n), f32(t), f32(ax), f32(ay))
+        bd, bs = diffuse @ P.T, specular @ P.T  # (n, K) unit-albedo measurements
+        out[s:s + CHUNK] = bd[:, :, None] * rho_d[:, None, :] + bs[:, :, None] * rho_s[:, None, :]
+    return out
+
+
+@pytest.fixture(scope="module")
+def rendered_scan(tmp_path_factory):
+    dev = load_device("builtin:lightstage-mini")
+    rig = Rig.from_device(dev)
+    rng = np.random.default_rng(7)
+    pats = np.round(rng.uniform(0, 1, (N_PATTERNS, dev.n_leds)) * 255) / 255
+    root = tmp_path_factory.mktemp("roundtrip")
+    (root / "frames").mkdir()
+    sha = save_patterns(root / "patterns.npy", pats)
+    pats = np.load(root / "patterns.npy")
+
+    cam = dev.camera
+    h, w = cam.height, cam.width
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = cam.unproject_rays(np.stack([u, v], -1)).reshape(-1, 3)
+    c = cam.centre_mm
+    t = -c[2] / rays[:, 2]
+    hit = c + t[:, None] * rays
+    # Render only the 2 x 2 pixels around each projected texel centre, the ones a bilinear lookup
+    # reads (speed: ~9k of 65k pixels).  Everything else stays black, so an ingest that sampled
+    # the wrong pixels would show large errors.
+    pix, _ = cam.project(dev.texel_positions_mm(RES))
+    near = np.zeros((h, w), bool)
+    base = np.floor(pix).astype(int)
+    for du in (0, 1):
+        for dv in (0, 1):
+            near[np.clip(base[:, 1] + dv, 0, h - 1), np.clip(base[:, 0] + du, 0, w - 1)] = True
+    inside = near.ravel() & (t > 0)
+    image = np.zeros((h * w, N_PATTERNS, 3), np.float32)
+    image[inside] = render_rgb(rig, pats, hit[inside])
+    image = image.reshape(h, w, N_PATTERNS, 3)
+    peak = float(image.max())
+    captures = []
+    for k in range(N_PATTERNS):
+        cam_rate = from_device_units(image[:, :, k], dev)  # camera values per second
+        frames = []
+        for i, e_rel in enumerate(EXPOSURES_S):
+            e = e_rel * 0.8 / peak
+            name = f"frames/p{k:02d}_e{i}.tif"
+            write_tiff16(root / name, cam_rate * e)
+            frames.append({"file": name, "exposure_s": e})
+        captures.append({"pattern": k, "frames": frames})
+    doc = {"format": "svbrdf-tool/scan", "version": 1, "device": "builtin:lightstage-mini",
+           "device_fingerprint": dev.fingerprint, "patterns": {"file": "patterns.npy", "sha256": sha},
+           "captures": captures, "meta": {"renderer": "tests/capture/test_roundtrip.py"}}
+    (root / "scan.json").write_text(json.dumps(doc, indent=1))
+    ref = render_rgb(rig, pats, dev.texel_positions_mm(RES))
+    return root, ref
+
+
+def test_roundtrip_against_texel_centre_rendering(rendered_scan):
+    root, ref = rendered_scan
+    m = ingest(root, resolution=RES, progress=False)
+    assert m.mask.all() and not m.warnings  # lightstage-mini sees the whole sample; nothing saturates
+    got = m.rgb[m.mask.ravel()]
+    want = ref[m.mask.ravel()]
+    assert np.all(want > 0)
+    rel = np.abs(got - want) / want
+    med = np.median(rel.reshape(-1, N_PATTERNS * 3), axis=0)
+    p95 = np.percentile(rel.reshape(-1, N_PATTERNS * 3), 95, axis=0)
+    assert med.max() <= MEDIAN_RTOL, f"median relative error per pattern/channel {med}"
+    assert p95.max() <= P95_RTOL, f"95th percentile relative error {p95}"
