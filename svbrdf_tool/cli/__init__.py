@@ -22,6 +22,8 @@ COMMAND_MODULES = [
     "info",
     "reconstruct",
     "batch",
+    "export_gltf",
+    "export_usd",
 ]
 
 

@@ -1,0 +1,24 @@
+"""``svbrdf-tool export-gltf``: an SVBRDF maps folder -> glTF 2.0 (.gltf + .bin + PNGs, or .glb)."""
+
+from __future__ import annotations
+
+import click
+
+
+@click.command("export-gltf")
+@click.argument("recon_dir", type=click.Path(path_type=str))
+@click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
+              help="Output file: .gltf (with .bin and PNG textures beside it) or .glb (one file).")
+@click.option("--name", help="Material and node name (default: the output file's stem).")
+def command(recon_dir, out_path, name):
+    """Write the SVBRDF of RECON_DIR (a reconstruction or ground-truth maps folder) as glTF 2.0.
+
+    A quad of the sample's physical size (metres, +Y up) with an anisotropic material:
+    KHR_materials_anisotropy, KHR_materials_specular, 16-bit data textures. See
+    docs/materials.md.
+    """
+    from ..outputs.gltf import write_gltf
+    from ..svbrdf import SVBRDF
+
+    path = write_gltf(SVBRDF.load(recon_dir), out_path, name=name, source=recon_dir)
+    click.echo(f"wrote {path}")

@@ -1,0 +1,24 @@
+"""``svbrdf-tool export-usd``: an SVBRDF maps folder -> USD (.usda + PNGs + .mtlx, or .usdz)."""
+
+from __future__ import annotations
+
+import click
+
+
+@click.command("export-usd")
+@click.argument("recon_dir", type=click.Path(path_type=str))
+@click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
+              help="Output file: .usda (with PNG textures and a .mtlx beside it) or .usdz (one package).")
+@click.option("--name", help="Material name (default: the output file's stem).")
+def command(recon_dir, out_path, name):
+    """Write the SVBRDF of RECON_DIR (a reconstruction or ground-truth maps folder) as USD.
+
+    A quad bound to a material with a UsdPreviewSurface network and a MaterialX
+    gltf_pbr network (render context mtlx) that carries the anisotropy. See
+    docs/materials.md.
+    """
+    from ..outputs.usd import write_usd
+    from ..svbrdf import SVBRDF
+
+    path = write_usd(SVBRDF.load(recon_dir), out_path, name=name, source=recon_dir)
+    click.echo(f"wrote {path}")
