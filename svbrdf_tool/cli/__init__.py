@@ -22,8 +22,10 @@ COMMAND_MODULES = [
     "info",
     "reconstruct",
     "batch",
+    "train",
     "export_gltf",
     "export_usd",
+    "export_onnx",
 ]
 
 

@@ -1,0 +1,39 @@
+"""``svbrdf-tool train``: train the capture network (latent AE, then gating + decoders + patterns)."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+
+import click
+
+
+@click.command("train")
+@click.option("--config", "config", required=True,
+              help="A preset (paper, default, tiny) or a config JSON path.")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Run directory (created; must be empty unless --resume).")
+@click.option("--device", "torch_device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
+              help="Where torch trains.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its latest checkpoint.")
+@click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
+              help="Wall-clock budget of the whole run (overrides the config's max_minutes).")
+@click.option("--seed", type=int, default=None, help="Override the config's seed.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def command(config, out_dir, torch_device, resume, max_minutes, seed, quiet):
+    """Train a network for a device and write a run directory (see docs/training.md)."""
+    try:
+        from ..training.config import load_config
+        from ..training.trainer import train
+    except ImportError as e:  # torch is the `train` extra
+        raise click.ClickException(f"training needs torch (pip install 'svbrdf-tool[train]'): {e}")
+
+    cfg = load_config(config)
+    if seed is not None:
+        cfg = cfg.with_overrides(seed=seed)
+    cmd = "svbrdf-tool " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    card = train(cfg, out_dir, torch_device=torch_device, resume=resume, max_minutes=max_minutes, command=cmd,
+                 progress=not quiet)
+    v = card["validation"]["main"]
+    click.echo(f"wrote {out_dir}: {card['steps']['ae']} AE + {card['steps']['main']} main steps, "
+               f"validation loss {v['val_loss']:.4g} (top-1), patterns sha256 {card['patterns_sha256'][:12]}")
