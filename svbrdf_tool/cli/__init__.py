@@ -20,6 +20,7 @@ from ..errors import SvbrdfError
 
 COMMAND_MODULES = [
     "info",
+    "simulate", "relight", "validate",
     "reconstruct",
     "batch",
     "train",
