@@ -58,7 +58,9 @@ class Measurements:
     warnings : list of str
         One line per problem that did not stop the ingest.
     timings : dict
-        Seconds: ``load``, ``read``, ``merge``, ``rectify``, ``total``.
+        Seconds: ``load`` (manifest, device, patterns, frame headers), ``geometry``
+        (texel projection and sampling weights), ``read`` (frame pixels), ``merge``
+        (HDR), ``rectify`` (radiometry and sampling), ``total``.
     scan_dir : Path or None
     """
 
@@ -149,6 +151,8 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
     else:
         scan = load_scan(scan_dir, patterns=patterns, device=device)
     dev = scan.device
+    timings = {"load": time.perf_counter() - t_start, "geometry": 0.0, "read": 0.0, "merge": 0.0, "rectify": 0.0}
+    t_geo = time.perf_counter()
     sampler = texel_sampler(dev, resolution)
     if sampler.n_seen == 0:
         raise InputError(f"no texel of the {resolution}x{resolution} grid is seen by the camera of '{dev.name}'",
@@ -156,7 +160,8 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
     footprint = sample_footprint(dev) | sampler.footprint()
     n_footprint = int(footprint.sum())
     seen_idx = np.flatnonzero(sampler.seen)
-    timings = {"load": time.perf_counter() - t_start, "read": 0.0, "merge": 0.0, "rectify": 0.0}
+    all_seen = seen_idx.size == sampler.seen.size
+    timings["geometry"] = time.perf_counter() - t_geo
 
     dark = dark_e = None
     if scan.dark is not None:
@@ -190,7 +195,12 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
                 )
                 texel_saturated |= sampler.touches(merged.saturated)
             values = sampler.sample(to_device_units(merged.radiance, dev))
-            rgb[seen_idx, cap.pattern] = values
+            if all_seen:
+                rgb[:, cap.pattern] = values
+            else:  # scatter into a contiguous (T, 3) first: a fancy-indexed strided write is ~10x slower
+                column = np.zeros((T, 3), np.float32)
+                column[seen_idx] = values
+                rgb[:, cap.pattern] = column
             del merged, values
             timings["rectify"] += time.perf_counter() - t
             bar.update(1)

@@ -44,7 +44,7 @@ class TexelSampler:
         Projected ``(u, v)`` of each centre (meaningless where not ``seen``).
     seen : (R*R,) bool
         In front of the camera and inside the image with a 1-pixel border.
-    index : (S, 4) int64
+    index : (S, 4) int32
         Flat pixel indices (``v * W + u``) of the 4 neighbours of each seen texel.
     weights : (S, 4) float32
         Their bilinear weights (sum 1).
@@ -66,10 +66,14 @@ class TexelSampler:
     def sample(self, image: np.ndarray) -> np.ndarray:
         """Bilinear samples (S, C) float32 of ``image`` (H, W, C) at the seen texels."""
         h, w = self.image_shape
-        flat = np.asarray(image, np.float32).reshape(h * w, -1)
-        out = flat[self.index[:, 0]] * self.weights[:, 0:1]
-        for k in range(1, 4):
-            out += flat[self.index[:, k]] * self.weights[:, k:k + 1]
+        img = np.asarray(image, np.float32).reshape(h * w, -1)
+        out = np.empty((self.n_seen, img.shape[1]), np.float32)
+        for c in range(img.shape[1]):  # one contiguous plane per channel: faster gathers
+            plane = np.ascontiguousarray(img[:, c])
+            acc = plane[self.index[:, 0]] * self.weights[:, 0]
+            for k in range(1, 4):
+                acc += plane[self.index[:, k]] * self.weights[:, k]
+            out[:, c] = acc
         return out
 
     def touches(self, flags: np.ndarray) -> np.ndarray:
@@ -98,7 +102,7 @@ def sample_footprint(device: Device) -> np.ndarray:
     c = cam.centre_mm
     out = np.zeros((h, w), bool)
     u = np.arange(w, dtype=np.float64)
-    step = max(1, (1 << 20) // max(w, 1))  # rows per block: about a million rays at a time
+    step = max(1, (1 << 17) // max(w, 1))  # rows per block: ~131k rays (a few MB per temporary)
     for r0 in range(0, h, step):
         v = np.arange(r0, min(r0 + step, h), dtype=np.float64)
         uu, vv = np.meshgrid(u, v)
@@ -136,7 +140,8 @@ def texel_sampler(device: Device, resolution: int) -> TexelSampler:
     fv = (vs - v0).astype(np.float32)
     u1 = np.minimum(u0 + 1, w - 1)
     v1 = np.minimum(v0 + 1, h - 1)
-    index = np.stack([v0 * w + u0, v0 * w + u1, v1 * w + u0, v1 * w + u1], axis=1)
+    # int32 is enough: frames are limited to 2^28 values (io.images.MAX_PIXELS), and it halves the memory
+    index = np.stack([v0 * w + u0, v0 * w + u1, v1 * w + u0, v1 * w + u1], axis=1).astype(np.int32)
     weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], axis=1).astype(np.float32)
     return TexelSampler(
         resolution=resolution,

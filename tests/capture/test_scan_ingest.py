@@ -47,7 +47,7 @@ def test_ingest_values_and_shapes(scan_dir, capsys):
     np.testing.assert_allclose(m.gray, m.rgb.mean(-1), rtol=1e-6)
     rgb, pos = m.masked()
     assert rgb.shape == (RES * RES, 2, 3) and pos.shape == (RES * RES, 3)
-    assert set(m.timings) == {"load", "read", "merge", "rectify", "total"}
+    assert set(m.timings) == {"load", "geometry", "read", "merge", "rectify", "total"}
     json.dumps(m.summary())
     assert "ingest" in capsys.readouterr().err  # the progress bar
 
