@@ -20,13 +20,15 @@ def _grid(res: int, size_mm):
 
 def brushed_metal(res: int = 64, angle_deg: float = 30.0, a_along: float = 0.02, a_across: float = 0.2,
                   rho_s=(2.0, 1.6, 1.1), rho_d=(0.03, 0.03, 0.035), tilt_deg: float = 3.0,
-                  size_mm=(200.0, 200.0), mask_border: int = 0, seed: int = 0) -> SVBRDF:
+                  size_mm=(200.0, 200.0), mask_border: int = 0, garbage: float = np.nan,
+                  seed: int = 0) -> SVBRDF:
     """Brushed metal: grooves along the tangent at ``angle_deg`` from +x (counter-clockwise, device
     frame), smooth along the grooves (``ax = a_along``), rough across (``ay = a_across``).
 
     Per-groove noise (constant along the grooves) tilts the normal across the grooves by up to
     ``tilt_deg`` and modulates rho_s by +-10 % and the alphas by +-5 %.  ``mask_border`` texels
-    at each edge are masked out (and filled with garbage that the writers must ignore).
+    at each edge are masked out and filled with ``garbage`` (NaN by default), which the writers
+    must ignore.
     """
     rng = np.random.default_rng(seed)
     X, Y = _grid(res, size_mm)
@@ -52,7 +54,7 @@ def brushed_metal(res: int = 64, angle_deg: float = 30.0, a_along: float = 0.02,
         mask[:k] = mask[-k:] = False
         mask[:, :k] = mask[:, -k:] = False
         for a in (n, t, spec, diff):
-            a[~mask] = np.nan
+            a[~mask] = garbage
     return SVBRDF(
         diffuse_albedo=diff.astype(np.float32), specular_albedo=spec.astype(np.float32),
         normal=n.astype(np.float32), tangent=t.astype(np.float32),
