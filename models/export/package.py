@@ -54,7 +54,7 @@ def _np_reference(w, m):
         g = 1 / (1 + np.exp(-mlp(sub, x)))
         pr = np.concatenate([pr * (1 - g), pr * g], axis=1)
     expert = pr.argmax(axis=1)
-    top2 = np.sort(pr, axis=1)[:, -2:] if pr.shape[1] > 1 else np.ones((len(x), 2))
+    top2 = np.sort(pr, axis=1)[:, -2:] if pr.shape[1] > 1 else np.array([[0.0, np.inf]] * len(x))
     z = np.zeros((len(x), w["latent_dim"]))
     for e in np.unique(expert):
         z[expert == e] = mlp(w["decoders"][e], x[expert == e])
@@ -88,10 +88,13 @@ def self_check(model_bytes: bytes, w: dict, n_rows: int = 512, seed: int = 0) ->
         raise InputError(f"export self-check: ONNX routing differs from the reference on "
                          f"{int(np.sum(e[clear] != re[clear]))} of {n_rows} rows")
     ok = clear & (e == re)
+    if ok.sum() < n_rows // 2:
+        raise InputError(f"export self-check: only {int(ok.sum())} of {n_rows} rows have a clear top-1 expert")
 
     def rel(a, b):
         scale = np.maximum(np.abs(b).max(axis=1), 1e-30)
-        return float((np.abs(a - b).max(axis=1) / scale)[ok].max())
+        r = (np.abs(a - b).max(axis=1) / scale)[ok]
+        return float(r.max()) if r.size else 0.0
 
     out = {"rows": n_rows, "experts_reached": int(np.unique(e).size), "max_rel_diffuse": rel(d, rd),
            "max_rel_specular": rel(s, rs)}

@@ -305,7 +305,8 @@ def _check_interface(session, card, onnx_path):
     if extra:
         raise InputError(f"graph has unexpected inputs {sorted(extra)} (the card says use_position="
                          f"{str(card['use_position']).lower()})", onnx_path)
-    leds = inputs.get("specular_leds")
+    # an input with a default initializer is listed by get_overridable_initializers, not get_inputs
+    leds = {i.name: i for i in session.get_overridable_initializers()}.get("specular_leds", inputs.get("specular_leds"))
     if leds is not None and (leds.type != "tensor(int64)" or len(leds.shape) != 1):
         raise InputError(f"graph input 'specular_leds' is {leds.type} {leds.shape}, expected tensor(int64) [M]", onnx_path)
     outputs = {o.name: o for o in session.get_outputs()}
