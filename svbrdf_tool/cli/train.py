@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import shlex
-import sys
 
 import click
 
@@ -31,7 +30,11 @@ def command(config, out_dir, torch_device, resume, max_minutes, seed, quiet):
     cfg = load_config(config)
     if seed is not None:
         cfg = cfg.with_overrides(seed=seed)
-    cmd = "svbrdf-tool " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    parts = ["svbrdf-tool", "train", "--config", config, "--out", out_dir, "--device", torch_device]
+    parts += ["--resume"] if resume else []
+    parts += ["--max-minutes", f"{max_minutes:g}"] if max_minutes is not None else []
+    parts += ["--seed", str(seed)] if seed is not None else []
+    cmd = " ".join(shlex.quote(str(a)) for a in parts)
     card = train(cfg, out_dir, torch_device=torch_device, resume=resume, max_minutes=max_minutes, command=cmd,
                  progress=not quiet)
     v = card["validation"]["main"]

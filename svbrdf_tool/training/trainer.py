@@ -231,6 +231,7 @@ class Trainer:
         self._sampler = sampler
         self._val = val
         self._ae_state = ae_state  # a pre-trained AE state dict to reuse (evaluation sweeps)
+        self.on_step = None  # optional callback(phase, step) after every optimiser step (tests, monitoring)
 
     # -- budget ----------------------------------------------------------------
 
@@ -324,6 +325,8 @@ class Trainer:
                 self.losses.write({"phase": phase, "step": step, "wall_s": f"{wall:.3f}", "loss": f"{lv:.6g}",
                                    "loss_d": f"{parts['loss_d']:.6g}", "loss_s": f"{parts['loss_s']:.6g}"})
                 bar.update(1)
+                if self.on_step is not None:
+                    self.on_step(phase, step)
                 if step % cfg.val_every == 0 and step < n_steps:
                     val = val_fn()
                     self.vlog.write({"phase": phase, "step": step, "wall_s": f"{wall:.3f}",
