@@ -47,6 +47,17 @@ def _type_ok(value: Any, t: str) -> bool:
     return isinstance(value, _TYPES[t])
 
 
+def _json_equal(a: Any, b: Any) -> bool:
+    """JSON equality as JSON Schema defines it: booleans are not the numbers 0 and 1."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return isinstance(a, bool) and isinstance(b, bool) and a == b
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_json_equal(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_json_equal(a[k], b[k]) for k in a)
+    return a == b
+
+
 def _errors(value: Any, schema: dict, root: dict, path: str):
     if "$ref" in schema:
         ref = schema["$ref"]
@@ -63,9 +74,9 @@ def _errors(value: Any, schema: dict, root: dict, path: str):
         if not any(_type_ok(value, t) for t in types):
             yield f"{where}: expected {' or '.join(types)}, got {type(value).__name__}"
             return
-    if "const" in schema and value != schema["const"]:
+    if "const" in schema and not _json_equal(value, schema["const"]):
         yield f"{where}: must be {json.dumps(schema['const'])}, got {json.dumps(value)[:60]}"
-    if "enum" in schema and value not in schema["enum"]:
+    if "enum" in schema and not any(_json_equal(value, e) for e in schema["enum"]):
         yield f"{where}: must be one of {', '.join(map(json.dumps, schema['enum']))}"
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         if value != value or value in (float("inf"), float("-inf")):
