@@ -1,0 +1,127 @@
+"""Shared pytest fixtures and options of the svbrdf-tool test suite.
+
+- ``xp``: an array backend, parametrised over numpy and torch (the torch case is
+  skipped where torch is not installed), so each physics test runs against both
+  libraries the physics serves (STYLE.md item 3, as Mitsuba's per-variant fixtures).
+- ``--regen-goldens``: rewrite the reference files in ``tests/references/``
+  instead of comparing against them (STYLE.md item 10).  Stored as
+  ``config.regen_goldens`` (bool); the ``regen_goldens`` fixture returns it and
+  ``golden_dir`` is the folder the references live in.
+- The ``slow`` and ``gpu`` markers are declared in pyproject.toml.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+GOLDEN_DIR = Path(__file__).parent / "references"
+
+
+def pytest_addoption(parser):
+    parser.addoption(
+        "--regen-goldens",
+        action="store_true",
+        default=False,
+        help="rewrite the golden reference files in tests/references/ instead of comparing against them",
+    )
+
+
+def pytest_configure(config):
+    config.regen_goldens = bool(config.getoption("--regen-goldens"))
+
+
+@pytest.fixture
+def regen_goldens(request) -> bool:
+    """True when pytest runs with ``--regen-goldens``."""
+    return request.config.regen_goldens
+
+
+@pytest.fixture
+def golden_dir() -> Path:
+    """``tests/references/``: small golden files, rewritten only by ``--regen-goldens``."""
+    return GOLDEN_DIR
+
+
+class ArrayBackend:
+    """One array library the physics runs on: conversion helpers around numpy or torch.
+
+    Attributes
+    ----------
+    name : "numpy" or "torch"
+    module : the library module (``numpy`` or ``torch``)
+    """
+
+    def __init__(self, name: str):
+        self.name = name
+        if name == "numpy":
+            self.module = np
+        else:
+            import torch
+
+            self.module = torch
+
+    def asarray(self, a, dtype: str = "float64"):
+        """``a`` (array-like) as an array of this backend with dtype ``"float64"`` or ``"float32"``."""
+        a = np.asarray(a, dtype=dtype)
+        if self.name == "numpy":
+            return a
+        return self.module.from_numpy(a.copy(order="C"))  # (np.ascontiguousarray would make 0-d arrays 1-d)
+
+    def to_numpy(self, x) -> np.ndarray:
+        """Any array of this backend (or a Python scalar) as a numpy array."""
+        if self.name == "torch" and isinstance(x, self.module.Tensor):
+            return x.detach().cpu().numpy()
+        return np.asarray(x)
+
+    def rig(self, device, dtype: str = "float64"):
+        """A :class:`~svbrdf_tool.physics.Rig` of ``device`` in this backend's array type."""
+        from svbrdf_tool.physics import Rig
+
+        rig = Rig.from_device(device, dtype=np.dtype(dtype))
+        if self.name == "numpy":
+            return rig
+        return rig.to_torch(dtype=getattr(self.module, dtype))
+
+    def __repr__(self) -> str:
+        return f"ArrayBackend({self.name!r})"
+
+
+_TORCH_MISSING = importlib.util.find_spec("torch") is None
+
+
+@pytest.fixture(
+    params=[
+        "numpy",
+        pytest.param("torch", marks=pytest.mark.skipif(_TORCH_MISSING, reason="torch is not installed")),
+    ]
+)
+def xp(request):
+    """The array backend of the test: numpy, then torch (skipped without torch).
+
+    torch runs single-threaded inside these tests: their arrays are small, and on a
+    shared 2-core machine intra-op threads only add contention (10x slower measured).
+    """
+    backend = ArrayBackend(request.param)
+    if backend.name != "torch":
+        yield backend
+        return
+    with single_torch_thread():
+        yield backend
+
+
+@contextlib.contextmanager
+def single_torch_thread():
+    """Run the block with ``torch.set_num_threads(1)``, restoring the previous count afterwards."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
