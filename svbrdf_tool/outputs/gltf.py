@@ -19,6 +19,9 @@ Content (glTF 2.0 core + two ratified/complete Khronos extensions):
 
 Both extensions are listed in ``extensionsUsed`` only (not required): a viewer
 without them still shows the diffuse colour, normal map and the smaller roughness.
+A material whose strength is 0 in every valid texel (isotropic to 16-bit precision) is
+written without ``KHR_materials_anisotropy``: viewers evaluate that extension's lobe in
+the mesh's tangent plane, which would make the highlight ignore the normal map.
 See :mod:`.textures` for the parameter mapping and docs/materials.md for what the
 glTF model preserves of DESIGN.md's GGX.
 """
@@ -57,6 +60,12 @@ TEXTURE_SLOTS = (
 )
 
 
+def texture_slots(tex: MaterialTextures) -> tuple:
+    """The texture slots a material uses: all of ``TEXTURE_SLOTS``, less the anisotropy texture
+    of an isotropic material."""
+    return tuple(s for s in TEXTURE_SLOTS if s[0] != "anisotropy" or tex.anisotropic)
+
+
 def write_texture_png(path: Path, image: np.ndarray, kind: str) -> Path:
     """Write an integer texture image exactly: ``linear16`` (uint16, Raw) or ``srgb8`` (uint8, sRGB-tagged)."""
     if kind == "linear16":
@@ -89,7 +98,8 @@ class _Buffer:
 
 def build_document(tex: MaterialTextures, sample_size_mm, name: str, images: list[dict],
                    buf: _Buffer, extras: dict | None = None) -> dict:
-    """The glTF JSON document; geometry is appended to ``buf``; ``images`` are the 5 image entries."""
+    """The glTF JSON document; geometry is appended to ``buf``; ``images`` are the image entries
+    in the order of :func:`texture_slots`."""
     q = sample_quad(sample_size_mm)
     accessors = []
 
@@ -112,7 +122,20 @@ def build_document(tex: MaterialTextures, sample_size_mm, name: str, images: lis
     indices_acc = accessors[indices]
     indices_acc["min"], indices_acc["max"] = [int(q["indices"].min())], [int(q["indices"].max())]
 
-    slot = {key: i for i, (key, _, _) in enumerate(TEXTURE_SLOTS)}
+    keys = [key for key, _, _ in texture_slots(tex)]
+    slot = {key: i for i, key in enumerate(keys)}
+    extensions = {}
+    if tex.anisotropic:
+        extensions["KHR_materials_anisotropy"] = {
+            "anisotropyStrength": 1.0,
+            "anisotropyRotation": 0.0,
+            "anisotropyTexture": {"index": slot["anisotropy"]},
+        }
+    extensions["KHR_materials_specular"] = {
+        "specularFactor": 1.0,
+        "specularColorFactor": [float(v) for v in tex.specular_color_factor],
+        "specularColorTexture": {"index": slot["specular_color"]},
+    }
     material = {
         "name": name,
         "pbrMetallicRoughness": {
@@ -122,18 +145,7 @@ def build_document(tex: MaterialTextures, sample_size_mm, name: str, images: lis
             "metallicRoughnessTexture": {"index": slot["metallic_roughness"]},
         },
         "normalTexture": {"index": slot["normal"], "scale": 1.0},
-        "extensions": {
-            "KHR_materials_anisotropy": {
-                "anisotropyStrength": 1.0,
-                "anisotropyRotation": 0.0,
-                "anisotropyTexture": {"index": slot["anisotropy"]},
-            },
-            "KHR_materials_specular": {
-                "specularFactor": 1.0,
-                "specularColorFactor": [float(v) for v in tex.specular_color_factor],
-                "specularColorTexture": {"index": slot["specular_color"]},
-            },
-        },
+        "extensions": extensions,
     }
     if tex.masked:
         material["alphaMode"] = "MASK"
@@ -143,14 +155,14 @@ def build_document(tex: MaterialTextures, sample_size_mm, name: str, images: lis
 
     doc = {
         "asset": {"version": "2.0", "generator": f"svbrdf-tool {__version__}"},
-        "extensionsUsed": ["KHR_materials_anisotropy", "KHR_materials_specular"],
+        "extensionsUsed": sorted(extensions),
         "scene": 0,
         "scenes": [{"name": name, "nodes": [0]}],
         "nodes": [{"name": name, "mesh": 0}],
         "meshes": [{"name": f"{name}_quad", "primitives": [
             {"attributes": attributes, "indices": indices, "material": 0, "mode": TRIANGLES}]}],
         "materials": [material],
-        "textures": [{"sampler": 0, "source": i, "name": part} for i, (_, part, _) in enumerate(TEXTURE_SLOTS)],
+        "textures": [{"sampler": 0, "source": i, "name": part} for i, (_, part, _) in enumerate(texture_slots(tex))],
         "samplers": [{"magFilter": LINEAR, "minFilter": LINEAR_MIPMAP_LINEAR,
                       "wrapS": CLAMP_TO_EDGE, "wrapT": CLAMP_TO_EDGE}],
         "images": images,
@@ -193,7 +205,7 @@ def write_gltf(svbrdf, path: str | os.PathLike, *, name: str | None = None, sour
         name = name or path.stem
         buf = _Buffer()
         images = []
-        for key, part, kind in TEXTURE_SLOTS:
+        for key, part, kind in texture_slots(tex):
             fname = f"{path.stem}_{part}.png"
             if glb:
                 tmp = write_texture_png(st.dir / f"_img_{part}.png", getattr(tex, key), kind)

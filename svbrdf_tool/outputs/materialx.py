@@ -51,11 +51,13 @@ class Conn:
     output: str
 
 
-def network(files: dict, specular_color_factor, masked: bool) -> list[Node]:
+def network(files: dict, specular_color_factor, masked: bool, anisotropic: bool = True) -> list[Node]:
     """Nodes of the MaterialX network, upstream first; the last is the gltf_pbr surface shader.
 
     ``files`` maps ``base_color``, ``metallic_roughness``, ``normal``, ``anisotropy``,
-    ``specular_color`` to texture file paths (as written into the document).
+    ``specular_color`` to texture file paths (as written into the document).  Without
+    ``anisotropic`` (strength 0 everywhere) the anisotropy image is left out and
+    ``anisotropy_strength`` keeps its default 0.
     """
     clamp = {"uaddressmode": ("string", "clamp"), "vaddressmode": ("string", "clamp")}
     f = [float(v) for v in specular_color_factor]
@@ -73,11 +75,12 @@ def network(files: dict, specular_color_factor, masked: bool) -> list[Node]:
         Node("specular_color_image", "gltf_image", "ND_gltf_image_color3_color3_1_0", "color3",
              {"file": ("filename", files["specular_color"]), "factor": ("color3", f), **clamp},
              {"file": "srgb_texture"}, {"out": "color3"}),
-        Node("anisotropy_image", "gltf_anisotropy_image", "ND_gltf_anisotropy_image", "multioutput",
-             {"file": ("filename", files["anisotropy"]), "anisotropy_strength": ("float", 1.0),
-              "anisotropy_rotation": ("float", 0.0)},
-             outputs={"anisotropy_strength_out": "float", "anisotropy_rotation_out": "float"}),
     ]
+    if anisotropic:
+        nodes.append(Node("anisotropy_image", "gltf_anisotropy_image", "ND_gltf_anisotropy_image", "multioutput",
+                          {"file": ("filename", files["anisotropy"]), "anisotropy_strength": ("float", 1.0),
+                           "anisotropy_rotation": ("float", 0.0)},
+                          outputs={"anisotropy_strength_out": "float", "anisotropy_rotation_out": "float"}))
     surface = {
         "base_color": ("color3", Conn("base_color_image", "outcolor")),
         "metallic": ("float", 0.0),
@@ -86,9 +89,10 @@ def network(files: dict, specular_color_factor, masked: bool) -> list[Node]:
         "specular": ("float", 1.0),
         "specular_color": ("color3", Conn("specular_color_image", "out")),
         "ior": ("float", 1.5),
-        "anisotropy_strength": ("float", Conn("anisotropy_image", "anisotropy_strength_out")),
-        "anisotropy_rotation": ("float", Conn("anisotropy_image", "anisotropy_rotation_out")),
     }
+    if anisotropic:
+        surface["anisotropy_strength"] = ("float", Conn("anisotropy_image", "anisotropy_strength_out"))
+        surface["anisotropy_rotation"] = ("float", Conn("anisotropy_image", "anisotropy_rotation_out"))
     if masked:
         surface["alpha"] = ("float", Conn("base_color_image", "outa"))
         surface["alpha_mode"] = ("integer", 1)  # MASK

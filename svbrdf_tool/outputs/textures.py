@@ -61,6 +61,9 @@ class MaterialTextures:
     preview_roughness : (R, R) uint16  linear isotropic roughness ``(ax ay)^(1/4)`` (alpha = the
         geometric mean of ax and ay) for models without anisotropy (UsdPreviewSurface).
     masked : bool  whether ``base_color`` carries an alpha mask.
+    anisotropic : bool  whether any valid texel has a non-zero strength code; when False the
+        writers leave the anisotropy out (glTF viewers then use the isotropic lobe, which
+        follows the normal map; see docs/materials.md).
     """
 
     base_color: np.ndarray
@@ -71,6 +74,7 @@ class MaterialTextures:
     specular_color_factor: np.ndarray
     preview_roughness: np.ndarray
     masked: bool
+    anisotropic: bool = True
     stats: dict = field(default_factory=dict)
 
 
@@ -246,16 +250,18 @@ def encode_textures(svbrdf, source=None) -> MaterialTextures:
     factor = np.asarray(factor, np.float64)
     spec01 = np.where(factor > 0, rho_s / np.where(factor > 0, factor, 1.0), 0.0)
 
+    anisotropy = _q16(np.concatenate([d2 * 0.5 + 0.5, strength[..., None]], -1))
     preview = np.sqrt(np.sqrt(m["ax"] * m["ay"]))  # alpha = sqrt(ax ay), roughness = sqrt(alpha)
     return MaterialTextures(
         base_color=base,
         metallic_roughness=_q16(np.stack([one, roughness, zero], -1)),
         normal=_q16(n * 0.5 + 0.5),
-        anisotropy=_q16(np.concatenate([d2 * 0.5 + 0.5, strength[..., None]], -1)),
+        anisotropy=anisotropy,
         specular_color=_q8_srgb(spec01),
         specular_color_factor=factor,
         preview_roughness=_q16(preview),
         masked=masked,
+        anisotropic=bool(anisotropy[..., 2][mask].max() > 0),
         stats={
             "resolution": int(res),
             "valid_texels": int(mask.sum()),

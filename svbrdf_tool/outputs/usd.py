@@ -60,8 +60,13 @@ _MTLX_TO_SDF = {
 }
 
 
-def _texture_names(stem: str) -> dict:
-    return {key: f"{stem}_usd_{part}.png" for key, part, _ in TEXTURE_SLOTS}
+def texture_slots(tex: MaterialTextures) -> tuple:
+    """The USD asset's textures: all of ``TEXTURE_SLOTS`` less the anisotropy of an isotropic material."""
+    return tuple(s for s in TEXTURE_SLOTS if s[0] != "anisotropy" or tex.anisotropic)
+
+
+def _texture_names(stem: str, tex: MaterialTextures) -> dict:
+    return {key: f"{stem}_usd_{part}.png" for key, part, _ in texture_slots(tex)}
 
 
 def build_stage(stage, tex: MaterialTextures, files: dict, sample_size_mm, name: str, extras: dict | None = None):
@@ -141,7 +146,8 @@ def build_stage(stage, tex: MaterialTextures, files: dict, sample_size_mm, name:
     mat.CreateSurfaceOutput().ConnectToSource(ps.CreateOutput("surface", Sdf.ValueTypeNames.Token))
 
     # ---------------- MaterialX network (render context "mtlx")
-    nodes = mtlx.network({k: f"./{v}" for k, v in files.items()}, tex.specular_color_factor, tex.masked)
+    nodes = mtlx.network({k: f"./{v}" for k, v in files.items()}, tex.specular_color_factor, tex.masked,
+                         tex.anisotropic)
     shaders = {}
     for n in nodes:
         sh = UsdShade.Shader.Define(stage, mpath.AppendChild(f"mtlx_{n.name}"))
@@ -198,12 +204,12 @@ def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, sourc
     usdz = path.suffix.lower() == ".usdz"
     tex = encode_textures(svbrdf, source)
     name = name or path.stem
-    files = _texture_names(path.stem)
+    files = _texture_names(path.stem, tex)
     with staged(path, SUFFIXES) as st:
         # textures and the layer live in the staging folder under their final names; for a
         # .usdz they are packaged from there and only the package is committed
         place = (lambda n: st.dir / n) if usdz else st.path
-        for key, _, kind in TEXTURE_SLOTS:
+        for key, _, kind in texture_slots(tex):
             write_texture_png(place(files[key]), getattr(tex, key), kind)
         layer_path = place(f"{path.stem}.usda")
         stage = Usd.Stage.CreateNew(str(layer_path))

@@ -86,15 +86,33 @@ def spun_metal(res: int = 64, a_radial: float = 0.25, a_tangential: float = 0.03
     )
 
 
-def isotropic_plastic(res: int = 64, alpha: float = 0.08, size_mm=(200.0, 200.0)) -> SVBRDF:
-    """A uniform isotropic dielectric (ax = ay): the control for the highlight-shape test."""
+def isotropic_plastic(res: int = 64, alpha: float = 0.08, size_mm=(200.0, 200.0), tilt_deg: float = 0.0,
+                      tilt_towards=(1.0, 0.0), quadrants: bool = False) -> SVBRDF:
+    """A uniform isotropic dielectric (ax = ay): the control for the highlight-shape test.
+
+    ``tilt_deg`` tilts the (uniform) normal from +z towards the device-frame direction
+    ``tilt_towards`` (x, y).  ``quadrants`` paints rho_d by quadrant of the texture: red in
+    the top-left (rows < R/2, columns < R/2), green top-right, blue bottom-left, grey
+    bottom-right -- to check the image orientation in a viewer.
+    """
     shape = (res, res, 3)
-    n = np.broadcast_to(np.array([0, 0, 1.0]), shape).copy()
-    t = np.broadcast_to(np.array([1.0, 0, 0]), shape).copy()
+    tau = np.deg2rad(tilt_deg)
+    d = np.asarray(tilt_towards, float) / np.linalg.norm(tilt_towards)
+    n0 = np.array([np.sin(tau) * d[0], np.sin(tau) * d[1], np.cos(tau)])
+    t0 = np.array([1.0, 0.0, 0.0]) - n0[0] * n0
+    t0 /= np.linalg.norm(t0)
+    rho_d = np.full(shape, [0.5, 0.1, 0.08])
+    if quadrants:
+        h = res // 2
+        rho_d[:h, :h] = [0.8, 0.02, 0.02]
+        rho_d[:h, h:] = [0.02, 0.8, 0.02]
+        rho_d[h:, :h] = [0.02, 0.02, 0.8]
+        rho_d[h:, h:] = [0.3, 0.3, 0.3]
     return SVBRDF(
-        diffuse_albedo=np.full(shape, [0.5, 0.1, 0.08], np.float32),
+        diffuse_albedo=rho_d.astype(np.float32),
         specular_albedo=np.full(shape, 1.0, np.float32),
-        normal=n.astype(np.float32), tangent=t.astype(np.float32),
+        normal=np.broadcast_to(n0, shape).astype(np.float32),
+        tangent=np.broadcast_to(t0, shape).astype(np.float32),
         roughness=np.full((res, res, 2), alpha, np.float32), mask=np.ones((res, res), bool),
         sample_size_mm=np.asarray(size_mm, float), meta={"material": "isotropic_plastic"},
     )

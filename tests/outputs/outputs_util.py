@@ -51,3 +51,57 @@ def usd_validation_errors(path) -> tuple[list[str], list[str]]:
                 continue
         errors.append(f"{e.GetName()}: {e.GetMessage()}")
     return errors, excluded
+
+
+def render_gltf(viewer: Path, jobs: list[dict], out_dir: Path, width: int = 256, height: int = 256,
+                timeout_s: float = 300) -> tuple[list[dict], list[np.ndarray]]:
+    """Render glTF files with three.js in headless Chromium (tools/viewer/render.mjs).
+
+    ``jobs``: dicts with ``gltf``, ``camera``, ``light`` ... (see render.mjs); ``out`` defaults to
+    ``out_dir/job<k>.png``.  Returns ``(results, images)``: render.mjs's per-job report and each
+    screenshot as (H, W, 3) float64 *linear* RGB (sRGB-decoded from the 8-bit PNG).
+    """
+    from svbrdf_tool.io.images import read_image
+    from svbrdf_tool.outputs.textures import srgb_decode
+
+    jobs = [{**j, "gltf": str(j["gltf"]), "out": str(j.get("out", out_dir / f"job{k}.png"))} for k, j in enumerate(jobs)]
+    spec = out_dir / "jobs.json"
+    spec.write_text(json.dumps({"width": width, "height": height, "jobs": jobs}))
+    p = subprocess.run(["node", str(viewer / "render.mjs"), str(spec)], capture_output=True, text=True,
+                       timeout=timeout_s)
+    assert p.returncode == 0, f"render.mjs failed ({p.returncode}): {p.stderr[-3000:]}"
+    report = json.loads(p.stdout)
+    images = [srgb_decode(read_image(j["out"], channels=3)) for j in jobs]
+    return report["results"], images
+
+
+def highlight_moments(specular: np.ndarray, floor: float = 0.1) -> dict:
+    """Shape of a highlight from its image (H, W) of specular radiance (>= 0).
+
+    Weights ``w = max(S - floor * max(S), 0)`` (the floor cuts the long GGX tails, whose
+    second moment diverges logarithmically and would be truncated by the quad's edges), then
+    the weighted centroid (col, row) and second central moments.  Returns ``centroid``,
+    ``elongation`` = sqrt(lambda_max / lambda_min), ``axis_deg`` = angle of the major axis
+    in image coordinates (atan2(row, col), mod 180), ``peak``.
+    """
+    s = np.asarray(specular, np.float64)
+    w = np.maximum(s - floor * s.max(), 0.0)
+    rows, cols = np.mgrid[: s.shape[0], : s.shape[1]]
+    m = w.sum()
+    c = np.array([(w * cols).sum() / m, (w * rows).sum() / m])
+    dc, dr = cols - c[0], rows - c[1]
+    cov = np.array([[(w * dc * dc).sum(), (w * dc * dr).sum()], [(w * dc * dr).sum(), (w * dr * dr).sum()]]) / m
+    lam, vec = np.linalg.eigh(cov)
+    major = vec[:, 1]
+    return {
+        "centroid": c,
+        "elongation": float(np.sqrt(lam[1] / max(lam[0], 1e-12))),
+        "axis_deg": float(np.degrees(np.arctan2(major[1], major[0])) % 180.0),
+        "peak": float(s.max()),
+    }
+
+
+def axis_difference_deg(a: float, b: float) -> float:
+    """Smallest difference between two axis angles (mod 180 degrees)."""
+    d = abs(a - b) % 180.0
+    return min(d, 180.0 - d)

@@ -109,6 +109,22 @@ def test_gltf_textures_round_trip_from_files(tmp_path):
     assert np.all(np.sum(dec["direction"] * m["t"], -1) > 0.9999)
 
 
+def test_isotropic_material_omits_the_anisotropy_extension(tmp_path):
+    from outputs_samples import isotropic_plastic
+
+    doc, _ = read_glb(write_gltf(isotropic_plastic(8), tmp_path / "m.glb"))
+    assert doc["extensionsUsed"] == ["KHR_materials_specular"]
+    assert "KHR_materials_anisotropy" not in doc["materials"][0]["extensions"]
+    assert [t["name"] for t in doc["textures"]] == ["baseColor", "metallicRoughness", "normal", "specularColor"]
+    # roughness = sqrt(alpha) as ever
+    assert encode_textures(isotropic_plastic(8, alpha=0.25)).metallic_roughness[0, 0, 1] == 32768
+    # one texel of anisotropy brings the extension back
+    sv = isotropic_plastic(8)
+    sv.roughness[3, 4, 0] *= 1.5
+    doc, _ = read_glb(write_gltf(sv, tmp_path / "a.glb"))
+    assert "KHR_materials_anisotropy" in doc["materials"][0]["extensions"]
+
+
 def test_masked_sample_uses_alpha_mask(tmp_path):
     out = write_gltf(brushed_metal(16, mask_border=2), tmp_path / "m.glb")
     doc, _ = read_glb(out)

@@ -38,10 +38,14 @@ def test_validator_reports_zero_errors_and_warnings(node_tools, tmp_path):
         assert (r["numErrors"], r["numWarnings"]) == (0, 0), (r["file"], _summary(r))
         # the validator really read the images (external and embedded) and the extensions
         images = [res for res in r["info"]["resources"] if res["pointer"].startswith("/images/")]
-        assert len(images) == 5 and all("image" in res for res in images), images
+        assert all("image" in res for res in images), images
         bits = sorted(res["image"]["bits"] for res in images)
-        assert bits == [8, 8, 16, 16, 16]
-        assert set(r["info"]["extensionsUsed"]) == {"KHR_materials_anisotropy", "KHR_materials_specular"}
+        if "isotropic" in str(r["file"]):  # no anisotropy texture, no extension
+            assert bits == [8, 8, 16, 16]
+            assert r["info"]["extensionsUsed"] == ["KHR_materials_specular"]
+        else:
+            assert bits == [8, 8, 16, 16, 16]
+            assert set(r["info"]["extensionsUsed"]) == {"KHR_materials_anisotropy", "KHR_materials_specular"}
 
 
 def test_validator_catches_broken_files(node_tools, tmp_path):

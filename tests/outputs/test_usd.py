@@ -173,6 +173,17 @@ def test_materialx_network_matches_mtlx_document_and_validates(tmp_path):
     assert {"anisotropy_strength", "anisotropy_rotation", "roughness", "normal", "specular_color"} <= names
 
 
+def test_isotropic_material_has_no_anisotropy_node(tmp_path):
+    write_usd(isotropic_plastic(8), tmp_path / "m.usda")
+    ok, msg = validate_mtlx(tmp_path / "m.mtlx")
+    assert ok, msg
+    text = (tmp_path / "m.mtlx").read_text()
+    assert "anisotropy" not in text
+    assert not (tmp_path / "m_usd_anisotropy.png").exists()
+    errors, _ = usd_validation_errors(tmp_path / "m.usda")
+    assert errors == []
+
+
 @pytest.mark.parametrize("old, new", [
     ('name="roughness" type="float"', 'name="roughness" type="color3"'),  # type mismatch
     ('nodename="normal_map"', 'nodename="no_such_node"'),  # dangling connection
