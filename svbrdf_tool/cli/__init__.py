@@ -23,7 +23,7 @@ COMMAND_MODULES = [
     "simulate", "relight", "validate",
     "reconstruct",
     "batch",
-    "train",
+    "train", "evaluate",
     "export_gltf",
     "export_usd",
     "export_onnx",

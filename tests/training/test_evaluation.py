@@ -1,0 +1,47 @@
+"""The small-scale evaluation: method definitions, PCA patterns, and an end-to-end smoke run."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from svbrdf_tool.device import load_device
+from svbrdf_tool.patterns import LEVELS
+from svbrdf_tool.training.config import load_config
+from svbrdf_tool.training.data import DataConfig, Sampler
+from svbrdf_tool.training.evaluation import METHODS, _decoder_params, method_config, run_evaluation
+from svbrdf_tool.training.pca import pca_patterns
+
+
+def test_method_configs():
+    base = load_config("eval-mini")
+    c = {m: method_config(base, m, 8, 8) for m in (*METHODS, "moe_topk", "moe_position")}
+    assert c["moe"].n_experts == 8 and c["moe_half"].n_experts == 4
+    assert c["ldae"].n_experts == c["ldae_2x"].n_experts == c["pca"].n_experts == 1
+    assert c["pca"].patterns == "pca" and c["moe"].patterns == "learned"
+    ratio = _decoder_params(c["ldae_2x"]) / _decoder_params(c["ldae"])
+    assert 1.8 < ratio < 2.2  # "2x capacity"
+    assert c["moe_topk"].loss.mode == "topk" and c["moe_position"].arch["use_position"]
+
+
+def test_pca_patterns_are_physical_pairs():
+    s = Sampler(load_device("lightstage-mini"), DataConfig())
+    p = pca_patterns(s, 6, torch.Generator().manual_seed(0), n_samples=512)
+    assert p.shape == (6, 768) and p.dtype == np.float32
+    assert p.min() >= 0 and p.max() <= 1
+    assert np.allclose(p * LEVELS, np.round(p * LEVELS), atol=1e-3)
+    for i in range(0, 6, 2):
+        assert not np.any((p[i] > 0) & (p[i + 1] > 0))  # P+ and P- have disjoint support
+        assert max(p[i].max(), p[i + 1].max()) == 1.0
+
+
+@pytest.mark.slow
+def test_evaluation_smoke(tmp_path):
+    doc = tmp_path / "docs" / "evaluation.md"
+    s = run_evaluation(tmp_path / "ev", doc, pattern_counts=(4,), main_steps=3, ae_steps=3, ablation_patterns=4,
+                       n_experts=4, log=lambda m: None)
+    assert [r["status"] for r in s["results"]] == ["ok"] * 7
+    assert doc.is_file() and (tmp_path / "docs" / "evaluation_loss.png").is_file()
+    assert "| LDAE |" in doc.read_text()
+    assert json.loads((tmp_path / "ev" / "results.json").read_text())["results"][0]["method"] == "moe"
