@@ -106,7 +106,7 @@ class Device:
     # ------------------------------------------------------------ identity/IO
     @functools.cached_property
     def fingerprint(self) -> str:
-        """sha256 over the canonical content (float64 little-endian arrays, sorted keys)."""
+        """sha256 over the canonical content (float64 little-endian arrays rounded to 1e-9, sorted keys)."""
         h = hashlib.sha256()
         h.update(b"svbrdf-tool/device/v1")
         parts = {
@@ -130,7 +130,9 @@ class Device:
             parts["flat_field"] = self.flat_field
         for key in sorted(parts):
             a = np.ascontiguousarray(parts[key])
-            a = a.astype("<i8") if a.dtype.kind in "iu" else a.astype("<f8")
+            # floats rounded to 1e-9 so that last-bit differences between platforms
+            # (e.g. a computed focal length or rotation) do not change the identity
+            a = a.astype("<i8") if a.dtype.kind in "iu" else (np.round(a.astype("<f8"), 9) + 0.0)
             h.update(key.encode())
             h.update(str(a.shape).encode())
             h.update(a.tobytes())
