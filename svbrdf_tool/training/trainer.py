@@ -132,7 +132,10 @@ def plot_losses(run_dir: Path) -> Path:
         ax.set_ylabel("Eq. 3 loss")
         ax.set_title(title)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "no steps in this run (reused)", ha="center", va="center", transform=ax.transAxes)
     fig.suptitle(run_dir.name)
     fig.tight_layout()
     out = run_dir / "loss_curve.png"
