@@ -132,7 +132,7 @@ class _Graph:
 
     def op(self, op_type, inputs, hint=None, n_out=1, **attrs):
         outs = [self.name(hint or op_type.lower()) for _ in range(n_out)]
-        self.nodes.append(helper.make_node(op_type, list(inputs), outs, name=self.name("n_" + op_type), **attrs))
+        self.nodes.append(helper.make_node(op_type, list(inputs), outs, name=f"{outs[0]}.{op_type}", **attrs))
         return outs[0] if n_out == 1 else outs
 
 
@@ -158,7 +158,7 @@ def _log1p(g: _Graph, v):
 def _expm1(g: _Graph, y):
     """exp(y) - 1 (absolute error <= 2^-23 max(1, e^y), see docs/inference.md)."""
     one = g.const(g.name("one"), np.float32(1))
-    return g.op("Sub", [g.op("Exp", [y]), one], "expm1")
+    return g.op("Sub", [g.op("Exp", [y], "specular_exp"), one], "specular_expm1")
 
 
 def _gating(g: _Graph, x, w, N1):
