@@ -10,7 +10,10 @@ import click
 @click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
               help="Output file: .gltf (with .bin and PNG textures beside it) or .glb (one file).")
 @click.option("--name", help="Material and node name (default: the output file's stem).")
-def command(recon_dir, out_path, name):
+@click.option("--anisotropy", type=click.Choice(["auto", "always", "never"]), default="auto", show_default=True,
+              help="Carry the anisotropy: auto = unless the maps are isotropic; never = isotropic roughness "
+                   "(ax ay)^(1/4), for viewers whose anisotropic lobe ignores normal maps (docs/materials.md).")
+def command(recon_dir, out_path, name, anisotropy):
     """Write the SVBRDF of RECON_DIR (a reconstruction or ground-truth maps folder) as glTF 2.0.
 
     A quad of the sample's physical size (metres, +Y up) with an anisotropic material:
@@ -20,5 +23,5 @@ def command(recon_dir, out_path, name):
     from ..outputs.gltf import write_gltf
     from ..svbrdf import SVBRDF
 
-    path = write_gltf(SVBRDF.load(recon_dir), out_path, name=name, source=recon_dir)
+    path = write_gltf(SVBRDF.load(recon_dir), out_path, name=name, source=recon_dir, anisotropy=anisotropy)
     click.echo(f"wrote {path}")

@@ -10,7 +10,10 @@ import click
 @click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
               help="Output file: .usda (with PNG textures and a .mtlx beside it) or .usdz (one package).")
 @click.option("--name", help="Material name (default: the output file's stem).")
-def command(recon_dir, out_path, name):
+@click.option("--anisotropy", type=click.Choice(["auto", "always", "never"]), default="auto", show_default=True,
+              help="Carry the anisotropy: auto = unless the maps are isotropic; never = isotropic roughness "
+                   "(ax ay)^(1/4), for viewers whose anisotropic lobe ignores normal maps (docs/materials.md).")
+def command(recon_dir, out_path, name, anisotropy):
     """Write the SVBRDF of RECON_DIR (a reconstruction or ground-truth maps folder) as USD.
 
     A quad bound to a material with a UsdPreviewSurface network and a MaterialX
@@ -20,5 +23,5 @@ def command(recon_dir, out_path, name):
     from ..outputs.usd import write_usd
     from ..svbrdf import SVBRDF
 
-    path = write_usd(SVBRDF.load(recon_dir), out_path, name=name, source=recon_dir)
+    path = write_usd(SVBRDF.load(recon_dir), out_path, name=name, source=recon_dir, anisotropy=anisotropy)
     click.echo(f"wrote {path}")

@@ -20,8 +20,10 @@ Content (glTF 2.0 core + two ratified/complete Khronos extensions):
 Both extensions are listed in ``extensionsUsed`` only (not required): a viewer
 without them still shows the diffuse colour, normal map and the smaller roughness.
 A material whose strength is 0 in every valid texel (isotropic to 16-bit precision) is
-written without ``KHR_materials_anisotropy``: viewers evaluate that extension's lobe in
-the mesh's tangent plane, which would make the highlight ignore the normal map.
+written without ``KHR_materials_anisotropy`` (``anisotropy="auto"``): viewers evaluate
+that extension's lobe in the mesh's tangent plane, so with it the highlight ignores the
+normal map.  ``anisotropy="never"`` drops it for any material (isotropic roughness
+``(ax ay)^(1/4)``), for normal-map-dominated, weakly anisotropic samples.
 See :mod:`.textures` for the parameter mapping and docs/materials.md for what the
 glTF model preserves of DESIGN.md's GGX.
 """
@@ -184,7 +186,8 @@ def _extras(svbrdf, tex: MaterialTextures) -> dict:
     }}
 
 
-def write_gltf(svbrdf, path: str | os.PathLike, *, name: str | None = None, source=None) -> Path:
+def write_gltf(svbrdf, path: str | os.PathLike, *, name: str | None = None, source=None,
+               anisotropy: str = "auto") -> Path:
     """Write ``svbrdf`` as glTF 2.0: ``path`` ending in ``.gltf`` (JSON + .bin + PNGs) or ``.glb``.
 
     Parameters
@@ -193,6 +196,8 @@ def write_gltf(svbrdf, path: str | os.PathLike, *, name: str | None = None, sour
     path : output file; its folder is created if missing; existing files are replaced.
     name : material / node name (default: the file's stem).
     source : the maps folder, named in error messages.
+    anisotropy : "auto" (default), "always" or "never": whether the anisotropy is carried
+        (:func:`.textures.encode_textures`; "auto" drops it only for isotropic maps).
 
     Returns the path of the main file.  Written atomically: on failure nothing is left in
     place.  Raises :class:`~svbrdf_tool.errors.InputError` for invalid maps and
@@ -200,7 +205,7 @@ def write_gltf(svbrdf, path: str | os.PathLike, *, name: str | None = None, sour
     """
     path = check_suffix(path, SUFFIXES)
     glb = path.suffix.lower() == ".glb"
-    tex = encode_textures(svbrdf, source)
+    tex = encode_textures(svbrdf, source, anisotropy)
     with staged(path, SUFFIXES) as st:
         name = name or path.stem
         buf = _Buffer()

@@ -52,7 +52,8 @@ class MaterialTextures:
     ----------
     base_color : (R, R, 3|4) uint8  sRGB-encoded rho_d; 4 channels (alpha = mask) when some
         texels are masked out.
-    metallic_roughness : (R, R, 3) uint16  linear; R = 1 (unused), G = roughness r, B = metallic 0.
+    metallic_roughness : (R, R, 3) uint16  linear; R = 1 (unused), G = roughness r (``sqrt(a_min)``,
+        or ``(ax ay)^(1/4)`` when the anisotropy is dropped), B = metallic 0.
     normal : (R, R, 3) uint16  linear; tangent-space unit normal n mapped by ``n * 0.5 + 0.5``.
     anisotropy : (R, R, 3) uint16  linear; RG = direction of the larger alpha in [-1, 1]
         mapped by ``d * 0.5 + 0.5``, B = strength s in [0, 1].
@@ -61,9 +62,9 @@ class MaterialTextures:
     preview_roughness : (R, R) uint16  linear isotropic roughness ``(ax ay)^(1/4)`` (alpha = the
         geometric mean of ax and ay) for models without anisotropy (UsdPreviewSurface).
     masked : bool  whether ``base_color`` carries an alpha mask.
-    anisotropic : bool  whether any valid texel has a non-zero strength code; when False the
-        writers leave the anisotropy out (glTF viewers then use the isotropic lobe, which
-        follows the normal map; see docs/materials.md).
+    anisotropic : bool  whether the writers carry the anisotropy (see ``encode_textures``'s
+        ``anisotropy`` mode); when False they leave it out and glTF viewers use the isotropic
+        lobe, which follows the normal map (docs/materials.md).
     """
 
     base_color: np.ndarray
@@ -219,11 +220,21 @@ def checked_maps(svbrdf, source=None) -> dict:
 
 
 # ---------------------------------------------------------------- encode / decode
-def encode_textures(svbrdf, source=None) -> MaterialTextures:
+ANISOTROPY_MODES = ("auto", "always", "never")
+
+
+def encode_textures(svbrdf, source=None, anisotropy: str = "auto") -> MaterialTextures:
     """Quantised texture set of ``svbrdf`` (see the module docstring for the mapping).
 
-    ``source`` names the maps folder in error messages.
+    ``source`` names the maps folder in error messages.  ``anisotropy`` (one of
+    ``ANISOTROPY_MODES``): ``"auto"`` carries the anisotropy unless every valid texel's strength
+    code is 0; ``"always"`` carries it regardless; ``"never"`` drops it and stores the isotropic
+    compromise ``(ax ay)^(1/4)`` as the roughness instead of ``sqrt(a_min)`` -- for viewers
+    whose anisotropic lobe ignores the normal map (docs/materials.md).
     """
+    if anisotropy not in ANISOTROPY_MODES:
+        raise InputError(f"anisotropy must be one of {', '.join(ANISOTROPY_MODES)}; got {anisotropy!r}")
+    mode = anisotropy
     m = checked_maps(svbrdf, source)
     n, t = m["n"], m["t"]
     b = np.cross(n, t)
@@ -252,6 +263,9 @@ def encode_textures(svbrdf, source=None) -> MaterialTextures:
 
     anisotropy = _q16(np.concatenate([d2 * 0.5 + 0.5, strength[..., None]], -1))
     preview = np.sqrt(np.sqrt(m["ax"] * m["ay"]))  # alpha = sqrt(ax ay), roughness = sqrt(alpha)
+    carried = {"auto": bool(anisotropy[..., 2][mask].max() > 0), "always": True, "never": False}[mode]
+    if mode == "never":
+        roughness = preview
     return MaterialTextures(
         base_color=base,
         metallic_roughness=_q16(np.stack([one, roughness, zero], -1)),
@@ -261,7 +275,7 @@ def encode_textures(svbrdf, source=None) -> MaterialTextures:
         specular_color_factor=factor,
         preview_roughness=_q16(preview),
         masked=masked,
-        anisotropic=bool(anisotropy[..., 2][mask].max() > 0),
+        anisotropic=carried,
         stats={
             "resolution": int(res),
             "valid_texels": int(mask.sum()),

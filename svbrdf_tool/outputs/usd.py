@@ -184,7 +184,8 @@ def _extras(svbrdf, tex: MaterialTextures) -> dict:
     }
 
 
-def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, source=None) -> Path:
+def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, source=None,
+              anisotropy: str = "auto") -> Path:
     """Write ``svbrdf`` as USD: ``path`` ending in ``.usda`` (+ PNGs + ``.mtlx``) or ``.usdz``.
 
     Parameters
@@ -193,6 +194,8 @@ def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, sourc
     path : output file; its folder is created if missing; existing files are replaced.
     name : material name (default: the file's stem), recorded in the layer's documentation.
     source : the maps folder, named in error messages.
+    anisotropy : "auto" (default), "always" or "never": whether the anisotropy is carried
+        (:func:`.textures.encode_textures`; "auto" drops it only for isotropic maps).
 
     Returns the path of the main file.  Written atomically (nothing is left in place on
     failure).  Raises :class:`~svbrdf_tool.errors.InputError` for invalid maps and
@@ -202,7 +205,7 @@ def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, sourc
 
     path = check_suffix(path, SUFFIXES)
     usdz = path.suffix.lower() == ".usdz"
-    tex = encode_textures(svbrdf, source)
+    tex = encode_textures(svbrdf, source, anisotropy)
     name = name or path.stem
     files = _texture_names(path.stem, tex)
     with staged(path, SUFFIXES) as st:

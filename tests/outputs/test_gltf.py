@@ -125,6 +125,28 @@ def test_isotropic_material_omits_the_anisotropy_extension(tmp_path):
     assert "KHR_materials_anisotropy" in doc["materials"][0]["extensions"]
 
 
+def test_anisotropy_modes(tmp_path):
+    from outputs_samples import isotropic_plastic
+
+    from svbrdf_tool.outputs.textures import Q16, anisotropy_from_alphas
+
+    sv = brushed_metal(8)
+    never = encode_textures(sv, anisotropy="never")
+    assert not never.anisotropic
+    m = checked_maps(sv)
+    expect = np.round(np.sqrt(np.sqrt(m["ax"] * m["ay"])) * Q16)
+    np.testing.assert_array_equal(never.metallic_roughness[..., 1], expect)
+    auto = encode_textures(sv)
+    np.testing.assert_array_equal(auto.metallic_roughness[..., 1],
+                                  np.round(anisotropy_from_alphas(m["ax"], m["ay"])[0] * Q16))
+    doc, _ = read_glb(write_gltf(sv, tmp_path / "n.glb", anisotropy="never"))
+    assert doc["extensionsUsed"] == ["KHR_materials_specular"]
+    doc, _ = read_glb(write_gltf(isotropic_plastic(8), tmp_path / "a.glb", anisotropy="always"))
+    assert "KHR_materials_anisotropy" in doc["extensionsUsed"]
+    with pytest.raises(InputError, match="anisotropy must be one of auto, always, never"):
+        write_gltf(sv, tmp_path / "x.glb", anisotropy="sometimes")
+
+
 def test_masked_sample_uses_alpha_mask(tmp_path):
     out = write_gltf(brushed_metal(16, mask_border=2), tmp_path / "m.glb")
     doc, _ = read_glb(out)

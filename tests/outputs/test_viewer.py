@@ -4,7 +4,8 @@ One Chromium session renders every job (tools/viewer/render.mjs).  The scene: th
 straight from above (camera at height H on +Y, image up = glTF -Z = device +y, so the image
 shows the texture the right way up), a directional light travelling straight down.  Each
 material is rendered twice, with and without the specular lobe (three.js specularIntensity
-0), and the difference is the highlight alone, whose second moments give its shape.
+0), and the difference is the highlight (less diffuse * F, which three.js takes from the
+diffuse; negligible at these albedos), whose second moments give its shape.
 
 Physics the checks rely on: with light and camera overhead, the highlight at image offset p
 needs half-vector slopes of about p / (2 H), so its extent along a direction scales with the
@@ -36,7 +37,17 @@ MATERIALS = {
     "isotropic": lambda: isotropic_plastic(32, alpha=0.06),
     "tilt_x": lambda: isotropic_plastic(32, alpha=0.03, tilt_deg=TILT_DEG, tilt_towards=(1, 0)),
     "tilt_y": lambda: isotropic_plastic(32, alpha=0.03, tilt_deg=TILT_DEG, tilt_towards=(0, 1)),
+    "tilt_x_nearly_isotropic": lambda: _nearly_isotropic(),
 }
+WRITE_OPTIONS = {"tilt_x_nearly_isotropic": {"anisotropy": "never"}}
+
+
+def _nearly_isotropic():
+    """A 3-degree +x tilt and ax = 1.05 ay: real fits are never exactly isotropic, so "auto" keeps
+    KHR_materials_anisotropy; written with anisotropy="never" the normal map moves the highlight."""
+    sv = isotropic_plastic(32, alpha=0.03, tilt_deg=TILT_DEG, tilt_towards=(1, 0))
+    sv.roughness[..., 0] *= 1.05
+    return sv
 # tolerances
 AXIS_TOL_DEG = 5.0  # the brushed materials' per-groove noise wobbles the streak by ~1 degree
 CENTRE_TOL_PX = 6.0  # browsers decode our 16-bit normal maps to 8 bits: 0 -> 128/255, a 0.22 deg
@@ -54,7 +65,7 @@ def renders(node_tools, chromium, tmp_path_factory):
     out = tmp_path_factory.mktemp("viewer")
     jobs, names = [], []
     for name, make in MATERIALS.items():
-        path = write_gltf(make(), out / f"{name}.glb")
+        path = write_gltf(make(), out / f"{name}.glb", **WRITE_OPTIONS.get(name, {}))
         for spec in (True, False):
             jobs.append({"gltf": path, "camera": CAMERA, "light": LIGHT, "specular": spec})
             names.append((name, spec))
@@ -104,7 +115,8 @@ def test_isotropic_highlight_is_round(renders):
     np.testing.assert_allclose(m["centroid"], SIZE_PX / 2, atol=CENTRE_TOL_PX)
 
 
-@pytest.mark.parametrize("name, axis, sign", [("tilt_x", 0, -1), ("tilt_y", 1, +1)])
+@pytest.mark.parametrize("name, axis, sign", [("tilt_x", 0, -1), ("tilt_y", 1, +1),
+                                              ("tilt_x_nearly_isotropic", 0, -1)])
 def test_normal_map_tilt_moves_the_highlight_as_physics_says(renders, name, axis, sign):
     """+x tilt: highlight at device -x (image left); +y tilt: at device -y (image down)."""
     m, _ = _highlight(renders, name)
