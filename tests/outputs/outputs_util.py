@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -54,11 +55,11 @@ def usd_validation_errors(path) -> tuple[list[str], list[str]]:
 
 
 def render_gltf(viewer: Path, jobs: list[dict], out_dir: Path, width: int = 256, height: int = 256,
-                timeout_s: float = 300) -> tuple[list[dict], list[np.ndarray]]:
+                timeout_s: float = 300, chromium: str | None = None) -> tuple[list[dict], list[np.ndarray]]:
     """Render glTF files with three.js in headless Chromium (tools/viewer/render.mjs).
 
     ``jobs``: dicts with ``gltf``, ``camera``, ``light`` ... (see render.mjs); ``out`` defaults to
-    ``out_dir/job<k>.png``.  Returns ``(results, images)``: render.mjs's per-job report and each
+    ``out_dir/job<k>.png``; ``chromium`` is the browser binary (default: render.mjs's).  Returns ``(results, images)``: render.mjs's per-job report and each
     screenshot as (H, W, 3) float64 *linear* RGB (sRGB-decoded from the 8-bit PNG).
     """
     from svbrdf_tool.io.images import read_image
@@ -67,8 +68,9 @@ def render_gltf(viewer: Path, jobs: list[dict], out_dir: Path, width: int = 256,
     jobs = [{**j, "gltf": str(j["gltf"]), "out": str(j.get("out", out_dir / f"job{k}.png"))} for k, j in enumerate(jobs)]
     spec = out_dir / "jobs.json"
     spec.write_text(json.dumps({"width": width, "height": height, "jobs": jobs}))
+    env = {**os.environ, **({"CHROMIUM": chromium} if chromium else {})}
     p = subprocess.run(["node", str(viewer / "render.mjs"), str(spec)], capture_output=True, text=True,
-                       timeout=timeout_s)
+                       timeout=timeout_s, env=env)
     assert p.returncode == 0, f"render.mjs failed ({p.returncode}): {p.stderr[-3000:]}"
     report = json.loads(p.stdout)
     images = [srgb_decode(read_image(j["out"], channels=3)) for j in jobs]

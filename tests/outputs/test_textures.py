@@ -147,7 +147,7 @@ def _broken(**changes):
 @pytest.mark.parametrize("changes, message", [
     ({"normal": lambda a: a * 2}, "normal map is not unit length"),
     ({"normal": lambda a: -a}, "normal points into the sample"),
-    ({"tangent": lambda a: a[:, :, [2, 1, 0]] * 0 + np.array([0, 0, 1.0])}, "tangent is parallel to the normal"),
+    ({"tangent": lambda a: a * 0 + np.array([0, 0, 1.0])}, "tangent is parallel to the normal"),
     ({"roughness": lambda a: a * 0}, "roughness (ax, ay) outside (0, 1]"),
     ({"roughness": lambda a: a + 1.0}, "roughness (ax, ay) outside (0, 1]"),
     ({"diffuse_albedo": lambda a: a + 2}, "diffuse_albedo outside [0, 1]"),

@@ -72,7 +72,7 @@ def renders(node_tools, chromium, tmp_path_factory):
     quad = write_gltf(isotropic_plastic(32, alpha=0.06, quadrants=True), out / "quadrants.gltf")
     jobs.append({"gltf": quad, "camera": CAMERA, "light": LIGHT, "specular": False, "ambient": 1.0})
     names.append(("quadrants", False))
-    results, images = render_gltf(node_tools, jobs, out, SIZE_PX, SIZE_PX)
+    results, images = render_gltf(node_tools, jobs, out, SIZE_PX, SIZE_PX, chromium=chromium)
     return {n: (r, img) for n, r, img in zip(names, results, images)}
 
 
