@@ -38,7 +38,8 @@ Q16 = 65535  # 16-bit PNG code range
 Q8 = 255  # 8-bit PNG code range
 UNIT_TOL = 1e-2  # |v| may differ from 1 by this much (EXR float32 maps, fitting output); renormalised
 ALPHA_LIMIT = 1.0  # glTF's alpha_t = mix(r^2, 1, s^2) cannot exceed 1
-RHO_D_TOL = 1e-3  # rho_d may exceed [0, 1] by float noise only; clipped to [0, 1]
+RHO_TOL = 0.05  # albedos up to this far outside [0, 1] (rho_d) / below 0 (rho_s) are clipped and
+#                 counted (fitting noise); further out is an error (wrong units, not albedo)
 MIN_NORMAL_Z = 1e-3  # a normal must point out of the sample (n.z > 0); glTF cannot show others
 
 
@@ -129,11 +130,13 @@ def checked_maps(svbrdf, source=None) -> dict:
 
     Checks shapes, finiteness, unit normals/tangents (within ``UNIT_TOL``, then renormalised),
     normals pointing out of the sample, tangents not parallel to normals (re-orthogonalised
-    by Gram-Schmidt), alphas in (0, 1], rho_d in [0, 1] and rho_s >= 0.  Raises
+    by Gram-Schmidt), alphas in (0, 1], rho_d in [0, 1] and rho_s >= 0 (within ``RHO_TOL``:
+    clipped, and counted in ``clipped_texels``).  Raises
     :class:`InputError` naming ``source`` (the maps folder) and the problem.
 
-    Returns a dict of (R, R, ...) float64 arrays ``rho_d, rho_s, n, t, ax, ay`` and the bool
-    ``mask``; masked-out texels hold rho = 0, n = +z, t = +x, ax = ay = 1.
+    Returns a dict of (R, R, ...) float64 arrays ``rho_d, rho_s, n, t, ax, ay``, the bool
+    ``mask``, ``sample_size_mm`` and ``clipped_texels``; masked-out texels hold rho = 0,
+    n = +z, t = +x, ax = ay = 1.
     """
     maps = {
         "diffuse_albedo": (svbrdf.diffuse_albedo, 3),
@@ -172,12 +175,12 @@ def checked_maps(svbrdf, source=None) -> dict:
         out[key] = a
 
     rho_d = out["rho_d"]
-    bad = mask & np.any((rho_d < -RHO_D_TOL) | (rho_d > 1 + RHO_D_TOL), axis=-1)
+    bad = mask & np.any((rho_d < -RHO_TOL) | (rho_d > 1 + RHO_TOL), axis=-1)
     if bad.any():
         raise InputError(f"diffuse_albedo outside [0, 1] in {int(bad.sum())} texels "
                          f"(range {rho_d[mask].min():.4g}..{rho_d[mask].max():.4g})", source)
     rho_s = out["rho_s"]
-    bad = mask & np.any(rho_s < -RHO_D_TOL, axis=-1)
+    bad = mask & np.any(rho_s < -RHO_TOL, axis=-1)
     if bad.any():
         raise InputError(f"specular_albedo is negative in {int(bad.sum())} texels (min {rho_s[mask].min():.4g})", source)
     alpha = out["alpha"]
@@ -205,9 +208,11 @@ def checked_maps(svbrdf, source=None) -> dict:
         raise InputError(f"tangent is parallel to the normal in {int(bad.sum())} texels", source)
     t = _unit(t)
 
+    clipped = mask & (np.any((rho_d < 0) | (rho_d > 1), axis=-1) | np.any(rho_s < 0, axis=-1))
     ez = np.array([0.0, 0.0, 1.0])
     ex = np.array([1.0, 0.0, 0.0])
     return {
+        "clipped_texels": int(clipped.sum()),
         "rho_d": np.where(m3, np.clip(rho_d, 0.0, 1.0), 0.0),
         "rho_s": np.where(m3, np.maximum(rho_s, 0.0), 0.0),
         "n": np.where(m3, n, ez),
@@ -282,6 +287,7 @@ def encode_textures(svbrdf, source=None, anisotropy: str = "auto") -> MaterialTe
             "alpha_range": [float(min(m["ax"][mask].min(), m["ay"][mask].min())),
                             float(max(m["ax"][mask].max(), m["ay"][mask].max()))],
             "specular_albedo_max": [float(v) for v in factor],
+            "albedo_clipped_texels": m["clipped_texels"],
         },
     )
 

@@ -137,6 +137,15 @@ def test_masked_texels_are_neutral_and_alpha_carries_the_mask():
     assert not full.masked and full.base_color.shape[-1] == 3
 
 
+def test_slightly_out_of_range_albedos_are_clipped_and_counted():
+    sv = brushed_metal(8)
+    sv.diffuse_albedo[0, 0] = 1.03
+    sv.specular_albedo[1, 1, 2] = -0.01
+    tex = encode_textures(sv)
+    assert tex.stats["albedo_clipped_texels"] == 2
+    assert np.all(tex.base_color[0, 0] == 255)
+
+
 def _broken(**changes):
     sv = brushed_metal(16)
     for k, v in changes.items():
@@ -151,6 +160,7 @@ def _broken(**changes):
     ({"roughness": lambda a: a * 0}, "roughness (ax, ay) outside (0, 1]"),
     ({"roughness": lambda a: a + 1.0}, "roughness (ax, ay) outside (0, 1]"),
     ({"diffuse_albedo": lambda a: a + 2}, "diffuse_albedo outside [0, 1]"),
+    ({"diffuse_albedo": lambda a: a * 100}, "diffuse_albedo outside [0, 1]"),  # percent, not albedo
     ({"specular_albedo": lambda a: a - 20}, "specular_albedo is negative"),
     ({"specular_albedo": lambda a: a * np.nan}, "specular_albedo map holds NaN"),
     ({"roughness": lambda a: a[:8]}, "roughness map has shape"),
