@@ -193,3 +193,17 @@ def test_write_material_dispatches_on_the_extension(tmp_path):
     assert write_material(brushed_metal(8), tmp_path / "x.glb").is_file()
     with pytest.raises(OutputError, match="valid: .gltf, .glb, .usda, .usdz"):
         write_material(brushed_metal(8), tmp_path / "x.fbx")
+
+
+def test_an_independent_reader_loads_the_files(tmp_path):
+    """pygltflib (a dev dependency; the writer itself uses only the standard library)."""
+    pygltflib = pytest.importorskip("pygltflib")
+    for suffix in (".gltf", ".glb"):
+        out = write_gltf(brushed_metal(8), tmp_path / f"m{suffix}")
+        g = pygltflib.GLTF2().load(str(out))
+        prim = g.meshes[0].primitives[0]
+        assert prim.attributes.TANGENT is not None and prim.attributes.TEXCOORD_0 is not None
+        assert set(g.materials[0].extensions) == {"KHR_materials_anisotropy", "KHR_materials_specular"}
+        assert len(g.images) == 5
+        if suffix == ".glb":
+            assert len(g.binary_blob()) == g.buffers[0].byteLength
