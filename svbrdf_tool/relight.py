@@ -384,8 +384,12 @@ def validate(recon_dir, scan_dir, capture: int | None = None, holdout: int | Non
 
     dev = scan.device
     if downsample > 1:
+        from .simulate import camera_hits
+
         photo = _downsample(photo, downsample)
-        unclipped = _downsample(unclipped.astype(np.float32), downsample) > 0.999
+        # a block counts if all its pixels are unclipped and see the sample (no background mixed in)
+        inside = camera_hits(scan.device).mask & unclipped
+        unclipped = _downsample(inside.astype(np.float32), downsample) > 0.999
         dev = scaled_device(dev, 1.0 / downsample)
         if (dev.camera.height, dev.camera.width) != photo.shape[:2]:
             raise InputError(f"downsample {downsample} needs a camera size divisible by it "

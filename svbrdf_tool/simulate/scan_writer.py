@@ -341,18 +341,20 @@ def simulate(
     dev = scaled_device(dev0, float(camera_scale))
     workers = default_workers() if workers is None else max(1, int(workers))
 
-    t0 = time.perf_counter()
-    svbrdf, source = _load_material(material, maps, resolution, seed, dev)
-    t_material = time.perf_counter() - t0
-    P, pat_info = _load_patterns(patterns, dev, n_patterns, seed, notes)
-    hold_seeds = holdout_pattern_seeds(seed, holdout)
-    P_hold = random_patterns(hold_seeds, dev.n_leds) if holdout else np.zeros((0, dev.n_leds), np.float32)
-    P_all = np.concatenate([P, P_hold]) if holdout else P
-    K_all = P_all.shape[0]
-    H, W = dev.camera.height, dev.camera.width
-    timings = {"material": t_material}
-
+    P, pat_info = _load_patterns(patterns, dev, n_patterns, seed, notes)  # cheap checks before the material
+    if material is not None and maps is None:
+        resolve_material_name(material)
     with atomic_output_dir(output_dir, marker="scan.json", overwrite=overwrite) as tmp:
+        t0 = time.perf_counter()
+        svbrdf, source = _load_material(material, maps, resolution, seed, dev)
+        t_material = time.perf_counter() - t0
+        hold_seeds = holdout_pattern_seeds(seed, holdout)
+        P_hold = random_patterns(hold_seeds, dev.n_leds) if holdout else np.zeros((0, dev.n_leds), np.float32)
+        P_all = np.concatenate([P, P_hold]) if holdout else P
+        K_all = P_all.shape[0]
+        H, W = dev.camera.height, dev.camera.width
+        timings = {"material": t_material}
+
         # ------------------------------------------------------------ render
         t0 = time.perf_counter()
         nbytes = K_all * H * W * 3 * 4
