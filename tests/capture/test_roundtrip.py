@@ -1,25 +1,32 @@
 """Round trip (issue 2 item 5): render a noise-free scan, ingest it, compare with texel-centre measurements.
 
-Forward model: :mod:`svbrdf_tool.physics` (``lumitexel_basis``), rendered per camera
-pixel: the pixel's ray (``Camera.unproject_rays``) meets the sample plane z = 0 at
-``x_p``; the material is evaluated there; the RGB measurement of pattern k is
-``(rho_d,c D(x_p) + rho_s,c S(x_p)) . P_k`` per channel c (unit-albedo lumitexels
-D, S; LED intensity 1).  Frames hold those device units (identity calibration:
-camera values per second) times the exposure, as 16-bit TIFFs.  The reference
-renders the same material directly at the texel centres.
+Two renderers, same comparison:
 
-Material choice: the camera samples the sample plane at ~1.2 px/mm on
-lightstage-mini (~4.9 px/mm horizontally and ~3 px/mm vertically on
-lightstage-12288, against 5.12 texels/mm at 1024^2), and ingest bilinearly
-interpolates camera pixels.  A material with detail finer than a camera pixel
-would be blurred by the camera itself, which is no fault of the ingest, so the
-test uses a *smooth* material (variations over tens of mm, roughness >= 0.15 so
-the highlights of the 40 mm-pitch LEDs spread over many pixels) and a low
-texture resolution (48^2, 0.24 texels/mm).
+1. **The simulator** (:func:`svbrdf_tool.simulate.simulate`, per camera pixel) writes a
+   noise-free scan; the reference is :func:`svbrdf_tool.simulate.render_texel_measurements`
+   of its ground-truth maps (the physics evaluated at the texel centres, no camera).
+2. **A minimal forward render in this file**, independent of the simulator (only
+   :mod:`svbrdf_tool.physics` shared): each camera pixel's ray
+   (``Camera.unproject_rays``) meets z = 0 at ``x_p``, an analytic material is evaluated
+   there, and the RGB measurement of pattern k is ``(rho_d,c D(x_p) + rho_s,c S(x_p)) . P_k``
+   (unit-albedo lumitexels D, S; LED intensity 1), written as 16-bit TIFF frames.
 
-Tolerance (issue 2): median relative error <= 1 % over the masked texels, per
-pattern and channel; the 95th percentile must stay <= 5 % (bilinear
-interpolation error of the smooth measurement field plus 16-bit quantisation).
+Material choice: ingest bilinearly interpolates camera pixels at the projected texel
+centres, and the simulator bilinearly interpolates the maps between texel centres.
+A texture whose neighbouring texels differ strongly (the built-in fabric's weave,
+leather's grain at their own texel size) then gives errors of several % that are the
+camera's blur, not an ingest fault (measured: fabric at 16^2 has a ~10 % median error,
+leather at 32^2 ~1 %).  The camera itself also samples coarsely: ~1.2 px/mm on
+lightstage-mini here (0.6 px/mm at ``camera_scale`` 0.5), against 4.9 px/mm (x) /
+3.1 px/mm (y) on lightstage-12288 for 5.12 texels/mm at 1024^2.  So the tests use a
+*smooth* analytic material (parameters varying over tens of mm, roughness >= 0.15 so
+the highlights of the 40 mm-pitch LEDs spread over many pixels) at 48^2, and the
+smoothest built-in material (brushed metal) at a low texture resolution (16^2).
+
+Tolerances (issue 2): median relative error <= 1 % over the masked texels; the 95th
+percentile <= 5 % (bilinear interpolation of the measurement field, 16-bit
+quantisation, and at the sample's edge taps that fall on pixels outside the sample,
+which the simulator leaves black).
 """
 
 from __future__ import annotations
@@ -29,8 +36,10 @@ import json
 import numpy as np
 import pytest
 
-from svbrdf_tool.capture import from_device_units, ingest
+from svbrdf_tool.capture import from_device_units, ingest, load_scan
 from svbrdf_tool.device import load_device
+from svbrdf_tool.simulate import render_texel_measurements, simulate
+from svbrdf_tool.svbrdf import SVBRDF
 from svbrdf_tool.io.images import write_tiff16
 from svbrdf_tool.patterns import save_patterns
 from svbrdf_tool.physics import Rig, lumitexel_basis
@@ -41,6 +50,14 @@ EXPOSURES_S = (1.0, 0.25)  # scaled below so the longer frame peaks at 0.8 of fu
 MEDIAN_RTOL = 0.01  # issue 2: within 1 % (median)
 P95_RTOL = 0.05  # bilinear interpolation of a smooth field + 16-bit quantisation
 CHUNK = 4096  # pixels per forward-model chunk: 4096 x 768 LEDs x 3 float32 ~ 38 MB
+CAMERA_SCALE = 0.5  # simulator tests: 128^2 camera (speed: ~4x fewer pixels to render)
+
+
+def relative_errors(got, want):
+    """(median, 95th percentile) of |got - want| / want, each the worst over patterns and channels."""
+    assert np.all(want > 0)
+    rel = (np.abs(got - want) / want).reshape(got.shape[0], -1)
+    return float(np.median(rel, axis=0).max()), float(np.percentile(rel, 95, axis=0).max())
 
 
 def smooth_material(pos_mm):
@@ -121,15 +138,49 @@ def rendered_scan(tmp_path_factory):
     return root, ref
 
 
-def test_roundtrip_against_texel_centre_rendering(rendered_scan):
+def test_roundtrip_own_renderer(rendered_scan):
     root, ref = rendered_scan
     m = ingest(root, resolution=RES, progress=False)
     assert m.mask.all() and not m.warnings  # lightstage-mini sees the whole sample; nothing saturates
-    got = m.rgb[m.mask.ravel()]
-    want = ref[m.mask.ravel()]
-    assert np.all(want > 0)
-    rel = np.abs(got - want) / want
-    med = np.median(rel.reshape(-1, N_PATTERNS * 3), axis=0)
-    p95 = np.percentile(rel.reshape(-1, N_PATTERNS * 3), 95, axis=0)
-    assert med.max() <= MEDIAN_RTOL, f"median relative error per pattern/channel {med}"
-    assert p95.max() <= P95_RTOL, f"95th percentile relative error {p95}"
+    med, p95 = relative_errors(m.rgb[m.mask.ravel()], ref[m.mask.ravel()])
+    assert med <= MEDIAN_RTOL, f"median relative error {med}"
+    assert p95 <= P95_RTOL, f"95th percentile relative error {p95}"
+
+
+def smooth_svbrdf(device, resolution):
+    """:func:`smooth_material` sampled at the texel centres as an SVBRDF (maps for the simulator)."""
+    rho_d, rho_s, n, t, ax, ay = smooth_material(device.texel_positions_mm(resolution))
+    t = t - np.sum(t * n, -1, keepdims=True) * n
+    t /= np.linalg.norm(t, axis=-1, keepdims=True)
+    img = lambda a: np.asarray(a, np.float32).reshape(resolution, resolution, -1)
+    return SVBRDF(diffuse_albedo=img(rho_d), specular_albedo=img(rho_s), normal=img(n), tangent=img(t),
+                  roughness=img(np.stack([ax, ay], -1)), mask=np.ones((resolution, resolution), bool),
+                  sample_size_mm=np.asarray(device.sample_size_mm, float))
+
+
+def simulator_roundtrip(root, texels, fmt="tiff16", **material):
+    simulate(root, device="builtin:lightstage-mini", n_patterns=N_PATTERNS, noise=False, fmt=fmt, seed=3,
+             camera_scale=CAMERA_SCALE, workers=1, chunk=CHUNK, progress=False, **material)
+    scan = load_scan(root)
+    truth = SVBRDF.load(root / "gt")
+    ref = render_texel_measurements(truth, scan.device, scan.patterns, chunk=CHUNK)
+    m = ingest(root, resolution=texels, progress=False)
+    assert m.device.fingerprint == scan.device.fingerprint  # the scaled camera travels as device.json
+    assert m.mask.mean() > 0.95, m.warnings
+    return relative_errors(m.rgb[m.mask.ravel()], ref[m.mask.ravel()])
+
+
+@pytest.mark.parametrize("fmt", ["tiff16", pytest.param("exr", marks=pytest.mark.slow)])
+def test_roundtrip_simulator_smooth_material(tmp_path, fmt):
+    dev = load_device("builtin:lightstage-mini")
+    med, p95 = simulator_roundtrip(tmp_path / "scan", RES, fmt=fmt, maps=smooth_svbrdf(dev, RES))
+    assert med <= MEDIAN_RTOL, f"median relative error {med}"
+    assert p95 <= P95_RTOL, f"95th percentile relative error {p95}"
+
+
+@pytest.mark.slow
+def test_roundtrip_simulator_procedural_material(tmp_path):
+    """The built-in brushed metal at 16^2 texels (12.5 mm): measured median ~0.4 %, p95 ~2 %."""
+    med, p95 = simulator_roundtrip(tmp_path / "scan", 16, material="brushed", resolution=16)
+    assert med <= MEDIAN_RTOL, f"median relative error {med}"
+    assert p95 <= P95_RTOL, f"95th percentile relative error {p95}"
