@@ -1,0 +1,35 @@
+"""GGX fitting of decoded lumitexels (DESIGN.md sections 3 and 5): batched, vectorised over texels.
+
+Entry point: :func:`fit_lumitexels` (see :mod:`.fit` for the method and the
+output conventions).  Parts: :mod:`.diffuse` (normal and gray rho_d),
+:mod:`.select` (the LEDs of the lobe), :mod:`.init` (closed-form lobe),
+:mod:`.lm` (batched Levenberg-Marquardt), :mod:`.albedo` (RGB albedos),
+:mod:`.reference` (the per-texel L-BFGS-B fit of Kang et al., for comparison).
+"""
+
+from .albedo import box_lsq_2, rgb_albedo
+from .fit import (
+    INIT_FALLBACK,
+    NO_DIFFUSE,
+    NO_SIGNAL,
+    NO_SPECULAR,
+    NOT_CONVERGED,
+    FitConfig,
+    FitResult,
+    canonical_frame,
+    fit_lumitexels,
+)
+
+__all__ = [
+    "fit_lumitexels",
+    "FitConfig",
+    "FitResult",
+    "canonical_frame",
+    "rgb_albedo",
+    "box_lsq_2",
+    "NO_DIFFUSE",
+    "NO_SPECULAR",
+    "INIT_FALLBACK",
+    "NOT_CONVERGED",
+    "NO_SIGNAL",
+]

@@ -1,0 +1,487 @@
+"""The GGX fit of decoded lumitexels: ``fit_lumitexels`` and its multi-core driver.
+
+Per texel (DESIGN.md sections 3 and 5; Ma et al. 2021, runtime section):
+
+1. normal and gray ``rho_d`` from the diffuse lumitexel (:mod:`.diffuse`: linear
+   least squares on the fully lit LED groups, repeated as the horizon settles);
+2. the LEDs that carry the specular lobe (:mod:`.select`: the peak's neighbours
+   plus a subsample of the LEDs above ``tau * max``), a coarse and a fine subset;
+3. the lobe in closed form (:mod:`.init`: one weighted least-squares solve gives
+   the normal, tangent, both alphas and ``rho_s``);
+4. Levenberg-Marquardt on the coarse subset, then on the fine one (:mod:`.lm`),
+   with the diffuse normal as a Gaussian prior (its least-squares covariance,
+   widened by ``prior_floor_deg`` for disagreement between the two lumitexels);
+5. the canonical frame (below), then RGB albedos against the measurements
+   (:mod:`.albedo`) when they are given.
+
+Canonical output: ``ax >= ay`` always, the tangent along ``ax`` (the direction
+the highlight stretches in), pointing into the +x half-space of the world
+(``t_x > 0``; ``t_y > 0`` where ``t_x`` is 0); ``b = n x t``.  Where
+``ax / ay < 1 + iso_tolerance`` the tangent is undefined by the data and is set
+to the world +x axis projected onto the tangent plane.
+
+Texels without a specular signal (``max(specular) <= specular_floor``) get the
+diffuse normal, ``rho_s = 0`` and ``ax = ay = ALPHA_MAX``; texels without a
+diffuse signal get the specular normal (starting from the half vector of the
+brightest LED and the camera) and ``rho_d = 0``.  ``status`` flags each case.
+
+Work is split into chunks of texels; with ``workers > 1`` the chunks go to a
+process pool (spawned processes, one BLAS/OpenMP thread each).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+
+from ..errors import InputError
+from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
+from ..physics.lumitexel import Rig
+from .albedo import rgb_albedo
+from .diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis
+from .forward import gathered_light_geometry, orthonormal_frame, specular_local, to_local
+from .init import ALPHA_START, closed_form_lobe
+from .lm import LobeData, LobeState, levenberg_marquardt
+from .select import LedTables, select_leds
+
+# status bits (FitResult.status)
+NO_DIFFUSE = 1  #: no usable diffuse signal: rho_d = 0, normal from the specular lobe
+NO_SPECULAR = 2  #: no specular signal: rho_s = 0, ax = ay = ALPHA_MAX, normal from the diffuse fit
+INIT_FALLBACK = 4  #: the closed-form initialisation was rejected; LM started from the trial frame
+NOT_CONVERGED = 8  #: the fine LM stage hit its iteration limit
+NO_SIGNAL = 16  #: neither lumitexel carries a signal (or the camera is below the surface)
+
+_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+_ENV_LOCK = threading.Lock()
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Settings of the fit (recorded in reports)."""
+
+    k_core_coarse: int = 24
+    """LEDs around the peak in the coarse stage."""
+    k_core_fine: int = 48
+    """LEDs around the peak in the fine stage (the coarse core is its nearest part)."""
+    k_spread_coarse: int = 64
+    """Subsampled lobe LEDs (above ``tau * max``) in the coarse stage."""
+    k_spread_fine: int = 256
+    """Subsampled lobe LEDs in the fine stage (a superset of the coarse ones)."""
+    tau: float = 0.01
+    """Lobe threshold relative to the texel's brightest specular value."""
+    eps_rel: float = 1e-3
+    """Floor of the log residuals, relative to the texel's brightest selected value."""
+    coarse_iterations: int = 8
+    """LM iterations on the coarse subset."""
+    fine_iterations: int = 3
+    """LM iterations on the fine subset."""
+    init_passes: int = 2
+    """Closed-form solves (each re-evaluates the masking term at the previous result)."""
+    init_max_deviation_deg: float = 10.0
+    """A closed-form normal further than this from the diffuse normal is rejected."""
+    normal_prior: bool = True
+    """Use the diffuse normal as a Gaussian prior in the specular fit."""
+    prior_floor_deg: float = 0.05
+    """Added (in quadrature) to the diffuse normal's standard deviation in the prior."""
+    specular_floor: float = 1e-9
+    """Texels whose brightest specular value is at or below this (device units) have no lobe."""
+    iso_tolerance: float = 1e-3
+    """``ax / ay`` below ``1 + iso_tolerance`` counts as isotropic (canonical tangent)."""
+    chunk: int = 256
+    """Texels per work item."""
+    table_spacing_mm: float = 10.0
+    """Node spacing of the interpolated diffuse group basis (flat samples)."""
+    rho_d_max: float | None = RHO_D_MAX
+    """Upper bound of the RGB diffuse albedo (None: non-negative only)."""
+    rho_s_max: float | None = RHO_S_MAX
+    """Upper bound of the RGB specular albedo (None: non-negative only)."""
+
+
+@dataclass
+class FitResult:
+    """Fitted parameters per texel (N texels); world frame, DESIGN.md section 3 units.
+
+    Attributes
+    ----------
+    normal, tangent : (N, 3) float32 unit vectors (canonical frame, see module docstring)
+    ax, ay : (N,) float32 roughness along the tangent and the bitangent, ax >= ay, in [0.006, 0.503]
+    rho_d_gray : (N,) gray diffuse albedo from the diffuse lumitexel, >= 0
+    rho_s_gray : (N,) gray specular albedo from the specular lumitexel, in [0, 10]
+    rho_d_rgb, rho_s_rgb : (N, 3) per-channel albedos (from the measurements when
+        given, else the gray values repeated)
+    cost : (N,) final LM cost of the fine stage (sum of squared log residuals, plus the prior)
+    residual_rms : (N,) RMS log residual of the specular fit (~ relative error of the fit)
+    diffuse_residual_rms : (N,) RMS relative residual of the diffuse fit
+    rgb_residual : (N, 3) RMS residual of the RGB solve relative to the measurements' RMS (0 if not run)
+    iterations : (N,) int32 LM iterations (coarse + fine)
+    status : (N,) uint8 bit flags NO_DIFFUSE, NO_SPECULAR, INIT_FALLBACK, NOT_CONVERGED, NO_SIGNAL
+    """
+
+    normal: np.ndarray
+    tangent: np.ndarray
+    ax: np.ndarray
+    ay: np.ndarray
+    rho_d_gray: np.ndarray
+    rho_s_gray: np.ndarray
+    rho_d_rgb: np.ndarray
+    rho_s_rgb: np.ndarray
+    cost: np.ndarray
+    residual_rms: np.ndarray
+    diffuse_residual_rms: np.ndarray
+    rgb_residual: np.ndarray
+    iterations: np.ndarray
+    status: np.ndarray
+
+    @property
+    def bitangent(self) -> np.ndarray:
+        """(N, 3) ``n x t``."""
+        return np.cross(self.normal, self.tangent)
+
+    def __len__(self) -> int:
+        return int(self.ax.shape[0])
+
+
+_FLOAT_FIELDS = {"normal", "tangent", "ax", "ay", "rho_d_gray", "rho_s_gray", "rho_d_rgb", "rho_s_rgb"}
+
+
+def _empty_result(N: int) -> dict:
+    return {
+        "normal": np.zeros((N, 3)),
+        "tangent": np.zeros((N, 3)),
+        "ax": np.zeros(N),
+        "ay": np.zeros(N),
+        "rho_d_gray": np.zeros(N),
+        "rho_s_gray": np.zeros(N),
+        "rho_d_rgb": np.zeros((N, 3)),
+        "rho_s_rgb": np.zeros((N, 3)),
+        "cost": np.zeros(N),
+        "residual_rms": np.zeros(N),
+        "diffuse_residual_rms": np.zeros(N),
+        "rgb_residual": np.zeros((N, 3)),
+        "iterations": np.zeros(N, np.int32),
+        "status": np.zeros(N, np.uint8),
+    }
+
+
+# ----------------------------------------------------------------------------- context
+@dataclass
+class FitContext:
+    """Per-rig tables shared by all chunks (built once, sent once to each worker)."""
+
+    rig: Rig
+    config: FitConfig
+    leds: LedTables
+    layout: GroupLayout
+    table: GroupBasisTable | None
+    patterns: np.ndarray | None = None
+    led_intensity_rgb: np.ndarray | None = None
+
+    @classmethod
+    def build(cls, rig: Rig, config: FitConfig, positions_mm, patterns=None, led_intensity_rgb=None) -> "FitContext":
+        leds = LedTables.build(rig, max(config.k_core_fine, config.k_core_coarse))
+        layout = GroupLayout.build(rig)
+        table = None
+        p = np.asarray(positions_mm, np.float64)
+        if p.shape[0] > 0 and np.ptp(p[:, 2]) < 1e-6:
+            lo, hi = p[:, :2].min(0), p[:, :2].max(0)
+            n_nodes = np.prod(np.floor((hi - lo) / config.table_spacing_mm) + 3)
+            if n_nodes < p.shape[0]:  # the table pays off when there are more texels than nodes
+                table = GroupBasisTable.build(rig, layout, lo, hi, float(p[0, 2]), config.table_spacing_mm)
+        return cls(rig, config, leds, layout, table, patterns, led_intensity_rgb)
+
+
+# ----------------------------------------------------------------------------- canonical frame
+def canonical_frame(frame, ax, ay, iso_tolerance):
+    """(tangent, bitangent, normal, ax, ay) in the canonical form of the module docstring.
+
+    ``frame`` (N, 3, 3) columns t, b, n; ``ax`` along t.
+    """
+    t, b, n = frame[:, :, 0].copy(), frame[:, :, 1].copy(), frame[:, :, 2].copy()
+    swap = ax < ay
+    t, b = np.where(swap[:, None], b, t), np.where(swap[:, None], -t, b)
+    ax, ay = np.where(swap, ay, ax), np.where(swap, ax, ay)
+    iso = ax < ay * (1.0 + iso_tolerance)
+    if iso.any():
+        fb = orthonormal_frame(n[iso])
+        t[iso] = fb[:, :, 0]
+    flip = (t[:, 0] < 0) | ((t[:, 0] == 0) & (t[:, 1] < 0))
+    t = np.where(flip[:, None], -t, t)
+    t = t - np.sum(t * n, -1, keepdims=True) * n
+    t /= np.linalg.norm(t, axis=-1, keepdims=True)
+    b = np.cross(n, t)
+    return t, b, n, ax, ay
+
+
+# ----------------------------------------------------------------------------- one chunk
+def _prior(frame_n, cov, sigma_s, floor_rad):
+    """Prior basis (N, 3, 2) and whitening (N, 2, 2) for the normal, scaled by the data noise ``sigma_s``."""
+    fb = orthonormal_frame(frame_n)
+    E = fb[:, :, :2]
+    C = np.einsum("nki,nkl,nlj->nij", E, cov, E) + (floor_rad**2) * np.eye(2)
+    lam, V = np.linalg.eigh(C)
+    lam = np.maximum(lam, 1e-30)
+    W = np.einsum("nik,nk,njk->nij", V, 1.0 / np.sqrt(lam), V)  # C^(-1/2)
+    return E, W * sigma_s[:, None, None]
+
+
+def _stage_data(rig, positions, wo, y_full, sel, eps_rel):
+    wi, g = gathered_light_geometry(rig, positions, sel.index)
+    y = np.take_along_axis(y_full, sel.index, axis=1).astype(np.float32)
+    y = np.where(sel.valid, y, np.float32(0))
+    eps = eps_rel * np.max(y, axis=1).astype(np.float64) + 1e-30
+    log_y = np.log(y + eps[:, None].astype(np.float32))
+    data = LobeData(wi=wi, g=g, wo=wo, log_y=log_y, eps=eps, w=sel.valid.astype(np.float32))
+    return data, y
+
+
+def _fit_specular(ctx: FitContext, positions, wo, y_full, n_trial, diffuse_ok, diffuse_cov):
+    """The specular lobe of texels that have one; returns per-texel arrays."""
+    cfg = ctx.config
+    rig = ctx.rig
+    N = positions.shape[0]
+    coarse, fine = select_leds(
+        y_full, ctx.leds, cfg.k_core_fine, (cfg.k_spread_coarse, cfg.k_spread_fine), cfg.tau
+    )
+    kc = cfg.k_core_coarse
+    coarse.index = np.concatenate([coarse.index[:, :kc], coarse.index[:, cfg.k_core_fine :]], 1)
+    coarse.valid = np.concatenate([coarse.valid[:, :kc], coarse.valid[:, cfg.k_core_fine :]], 1)
+    d1, y1 = _stage_data(rig, positions, wo, y_full, coarse, cfg.eps_rel)
+    # trial frame: the diffuse normal, else the half vector of the brightest LED
+    n_half = half_vector(d1.wi[:, 0], wo)
+    n0 = np.where(diffuse_ok[:, None], n_trial, n_half)
+    frame0 = orthonormal_frame(n0)
+    a0 = np.full(N, ALPHA_START)
+    frame, ax, ay, rho_s, ok = closed_form_lobe(d1.wi, d1.g, wo, y1, coarse.valid, frame0, a0, a0, passes=cfg.init_passes)
+    dev_ok = np.sum(frame[:, :, 2] * n0, -1) > np.cos(np.radians(cfg.init_max_deviation_deg))
+    ok &= dev_ok | ~diffuse_ok
+    frame = np.where(ok[:, None, None], frame, frame0)
+    ax, ay = np.where(ok, ax, ALPHA_START), np.where(ok, ay, ALPHA_START)
+    # rho_s where the closed form gave none: match the brightest selected LED
+    S = specular_local(to_local(frame, d1.wi), to_local(frame, wo), d1.g, ax, ay)
+    Smax = np.max(np.where(coarse.valid, S, 0.0), axis=1)
+    rho_fb = np.where(Smax > 0, np.max(y1, 1) / np.where(Smax > 0, Smax, 1.0), 1.0)
+    rho_s = np.where(ok & (rho_s > 0), rho_s, np.clip(rho_fb, 1e-9, RHO_S_MAX))
+    state = LobeState(frame, np.log(ax), np.log(ay), np.log(rho_s))
+    use_prior = cfg.normal_prior & diffuse_ok
+    floor_rad = np.radians(cfg.prior_floor_deg)
+
+    def with_prior(data, sigma):
+        if not use_prior.any():
+            return data
+        E, W = _prior(n_trial, diffuse_cov, sigma, floor_rad)
+        data.prior_basis = E
+        data.prior_whiten = np.where(use_prior[:, None, None], W, 0.0)
+        return data
+
+    n_valid1 = np.maximum(coarse.valid.sum(1), 7)
+    r0 = d1.w * (np.log(np.exp(state.ls)[:, None] * S + d1.eps[:, None]) - d1.log_y)
+    sigma0 = np.clip(np.sqrt(np.sum(r0 * r0, 1) / (n_valid1 - 6)), 1e-4, 1.0)
+    d1 = with_prior(d1, sigma0)
+    state, rep1 = levenberg_marquardt(d1, state, cfg.coarse_iterations)
+    sigma1 = np.clip(np.sqrt(rep1.cost / (n_valid1 - 6)), 1e-4, 1.0)
+    d2, _ = _stage_data(rig, positions, wo, y_full, fine, cfg.eps_rel)
+    d2 = with_prior(d2, sigma1)
+    state, rep2 = levenberg_marquardt(d2, state, cfg.fine_iterations)
+    n_valid2 = np.maximum(fine.valid.sum(1), 1)
+    # data part of the final cost (without the prior rows)
+    wi_l, wo_l = to_local(state.frame, d2.wi), to_local(state.frame, wo)
+    m = np.exp(state.ls)[:, None] * specular_local(wi_l, wo_l, d2.g, np.exp(state.la), np.exp(state.lb))
+    r = d2.w * (np.log(m + d2.eps[:, None]) - d2.log_y)
+    rms = np.sqrt(np.sum(r * r, 1) / n_valid2)
+    status = np.where(ok, 0, INIT_FALLBACK) | np.where(rep2.converged, 0, NOT_CONVERGED)
+    return state, rep2.cost, rms, rep1.iterations + rep2.iterations, status.astype(np.uint8)
+
+
+def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb=None) -> dict:
+    """Fit one chunk of texels; returns the :class:`FitResult` fields as a dict of arrays."""
+    cfg = ctx.config
+    rig = ctx.rig
+    pos = np.asarray(positions_mm, np.float64)
+    N = pos.shape[0]
+    out = _empty_result(N)
+    if N == 0:
+        return out
+    wo = view_direction(rig, pos).astype(np.float64)
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    if ctx.table is not None and ctx.table.covers(pos):
+        A, u, cone = ctx.table(pos)
+    else:
+        A, u, cone = group_basis(rig, ctx.layout, pos)
+    dfit = fit_diffuse(A, u, cone, diffuse, wo)
+    y_full = np.asarray(specular)
+    ymax = np.max(y_full, axis=1)
+    has_spec = ymax > cfg.specular_floor
+    status = np.where(dfit.ok, 0, NO_DIFFUSE).astype(np.uint8)
+    normal = np.where(dfit.ok[:, None], dfit.normal, np.array([0.0, 0.0, 1.0]))
+    frame = orthonormal_frame(normal)
+    ax = np.full(N, ALPHA_MAX)
+    ay = np.full(N, ALPHA_MAX)
+    rho_s = np.zeros(N)
+    idx = np.nonzero(has_spec)[0]
+    if idx.size:
+        state, cost, rms, iters, st = _fit_specular(
+            ctx, pos[idx], wo[idx], y_full[idx], dfit.normal[idx], dfit.ok[idx], dfit.normal_cov[idx]
+        )
+        frame[idx] = state.frame
+        ax[idx], ay[idx], rho_s[idx] = np.exp(state.la), np.exp(state.lb), np.exp(state.ls)
+        out["cost"][idx], out["residual_rms"][idx], out["iterations"][idx] = cost, rms, iters
+        status[idx] |= st
+    status |= np.where(has_spec, 0, NO_SPECULAR).astype(np.uint8)
+    facing = np.sum(frame[:, :, 2] * wo, -1) > 0
+    no_signal = (~dfit.ok & ~has_spec) | ~facing
+    status |= np.where(no_signal, NO_SIGNAL, 0).astype(np.uint8)
+    t, b, n, ax, ay = canonical_frame(frame, ax, ay, cfg.iso_tolerance)
+    rho_d = np.where(dfit.ok, dfit.rho_d, 0.0)
+    rho_s = np.where(no_signal, 0.0, rho_s)
+    out.update(normal=n, tangent=t, ax=ax, ay=ay, rho_d_gray=rho_d, rho_s_gray=rho_s)
+    out["diffuse_residual_rms"] = np.sqrt(dfit.cost / np.maximum(dfit.n_used, 1))
+    out["status"] = status
+    if measurements_rgb is not None:
+        upper = (cfg.rho_d_max, cfg.rho_s_max)
+        rd, rs, res = rgb_albedo(
+            rig, pos, n, t, ax, ay, measurements_rgb, ctx.patterns, ctx.led_intensity_rgb, upper=upper
+        )
+        out["rho_d_rgb"], out["rho_s_rgb"], out["rgb_residual"] = rd, rs, res
+    else:
+        out["rho_d_rgb"] = np.repeat(rho_d[:, None], 3, 1)
+        out["rho_s_rgb"] = np.repeat(rho_s[:, None], 3, 1)
+    return out
+
+
+# ----------------------------------------------------------------------------- pool
+_WORKER_CTX: FitContext | None = None
+
+
+def _worker_init(ctx: FitContext) -> None:
+    global _WORKER_CTX
+    _WORKER_CTX = ctx
+
+
+def _worker_run(args):
+    start, pos, dif, spe, meas = args
+    return start, fit_chunk(_WORKER_CTX, pos, dif, spe, meas)
+
+
+def _make_pool(workers: int, ctx: FitContext):
+    """A spawn-context pool whose processes run one BLAS/OpenMP thread each."""
+    import multiprocessing as mp
+
+    with _ENV_LOCK:  # the children read the thread counts from the environment at start
+        saved = {k: os.environ.get(k) for k in _THREAD_ENV}
+        try:
+            for k in _THREAD_ENV:
+                os.environ[k] = "1"
+            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(ctx,))
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    return pool
+
+
+def _check_inputs(rig, positions_mm, diffuse, specular, measurements_rgb, patterns):
+    L, G = rig.n_leds, rig.n_groups
+    positions_mm = np.asarray(positions_mm)
+    if positions_mm.ndim != 2 or positions_mm.shape[1] != 3:
+        raise InputError(f"positions_mm must be (N, 3), got {positions_mm.shape}")
+    N = positions_mm.shape[0]
+    diffuse, specular = np.asarray(diffuse), np.asarray(specular)
+    if diffuse.shape != (N, G):
+        raise InputError(f"diffuse lumitexels must be (N, G) = ({N}, {G}) for this device, got {diffuse.shape}")
+    if specular.shape != (N, L):
+        raise InputError(f"specular lumitexels must be (N, L) = ({N}, {L}) for this device, got {specular.shape}")
+    for name, a in (("positions_mm", positions_mm), ("diffuse", diffuse), ("specular", specular)):
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"{name} holds NaN or infinite values")
+    if (measurements_rgb is None) != (patterns is None):
+        raise InputError("measurements_rgb and patterns go together: give both or neither")
+    if measurements_rgb is not None:
+        measurements_rgb, patterns = np.asarray(measurements_rgb), np.asarray(patterns)
+        if patterns.ndim != 2 or patterns.shape[1] != L:
+            raise InputError(f"patterns must be (K, L) with L = {L}, got {patterns.shape}")
+        K = patterns.shape[0]
+        if measurements_rgb.shape != (N, K, 3):
+            raise InputError(f"measurements_rgb must be (N, K, 3) = ({N}, {K}, 3), got {measurements_rgb.shape}")
+        if not np.all(np.isfinite(measurements_rgb)):
+            raise InputError("measurements_rgb holds NaN or infinite values")
+    return positions_mm, np.maximum(diffuse, 0), np.maximum(specular, 0), measurements_rgb, patterns
+
+
+def fit_lumitexels(
+    rig: Rig,
+    positions_mm,
+    diffuse,
+    specular,
+    measurements_rgb=None,
+    patterns=None,
+    workers: int = 1,
+    progress=None,
+    config: FitConfig | None = None,
+    led_intensity_rgb=None,
+) -> FitResult:
+    """Fit anisotropic GGX (DESIGN.md section 3) to decoded lumitexels, per texel.
+
+    Parameters
+    ----------
+    rig : :class:`svbrdf_tool.physics.Rig` (``Rig.from_device(device)``), numpy
+    positions_mm : (N, 3) texel positions, world frame, mm
+    diffuse : (N, G) diffuse lumitexels (group means at rho_d = 1 scaled by rho_d), device units
+    specular : (N, L) specular lumitexels (per LED), device units
+    measurements_rgb : (N, K, 3) or None, RGB measurements under ``patterns``, device units
+    patterns : (K, L) or None, the physical patterns of the measurements, values in [0, 1]
+    workers : processes (1: run in this process)
+    progress : None, or an object with ``update(n_texels)`` (e.g. :class:`svbrdf_tool.progress.Progress`)
+    config : :class:`FitConfig` (defaults if None)
+    led_intensity_rgb : (L, 3) or None, the device's RGB LED intensities for the RGB
+        solve (``Device.led_intensity``); None means every channel has the rig's gray intensity
+
+    Returns
+    -------
+    :class:`FitResult`; negative lumitexel values are clipped to 0 first.
+
+    Raises
+    ------
+    InputError : shapes that do not match the rig, non-finite values, or
+        measurements without patterns.
+    """
+    cfg = config or FitConfig()
+    positions_mm, diffuse, specular, measurements_rgb, patterns = _check_inputs(
+        rig, positions_mm, diffuse, specular, measurements_rgb, patterns
+    )
+    N = positions_mm.shape[0]
+    ctx = FitContext.build(rig, cfg, positions_mm, patterns, led_intensity_rgb)
+    res = _empty_result(N)
+    chunks = [(s, min(s + cfg.chunk, N)) for s in range(0, N, max(int(cfg.chunk), 1))]
+    item = lambda s, e: (
+        s,
+        positions_mm[s:e],
+        diffuse[s:e],
+        specular[s:e],
+        None if measurements_rgb is None else measurements_rgb[s:e],
+    )
+
+    def store(start, part):
+        n = part["ax"].shape[0]
+        for k, v in part.items():
+            res[k][start : start + n] = v
+        if progress is not None:
+            progress.update(n)
+
+    if workers <= 1 or len(chunks) <= 1:
+        for s, e in chunks:
+            store(s, fit_chunk(ctx, *item(s, e)[1:]))
+    else:
+        pool = _make_pool(min(int(workers), len(chunks)), ctx)
+        try:
+            for start, part in pool.imap_unordered(_worker_run, (item(s, e) for s, e in chunks)):
+                store(start, part)
+        finally:
+            pool.terminate()
+            pool.join()
+    out = {k: (v.astype(np.float32) if k in _FLOAT_FIELDS else v) for k, v in res.items()}
+    return FitResult(**out)

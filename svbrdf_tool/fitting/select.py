@@ -1,0 +1,119 @@
+"""Which LEDs carry the specular lobe of a texel: the LED subsets the fit runs on.
+
+Per texel, from the specular lumitexel ``y`` (N, L):
+
+- the *core*: the brightest LED and its nearest neighbours on the device (by
+  3D distance between LEDs, precomputed once per rig), ordered by distance:
+  dense samples around the peak, whatever the lobe's width;
+- the *spread*: a fixed pseudo-random subsample of the LEDs whose value exceeds
+  ``tau * max(y)`` (the lobe's shoulder and, for wide lobes, most of it), about
+  ``k_spread`` of them.  Each LED has a fixed priority ``u_l`` in [0, 1); LED
+  ``l`` is picked when ``u_l < k_spread / M`` (``M`` the texel's candidate
+  count), so subsets of different sizes are nested (coarse within fine) and the
+  choice is deterministic.
+
+Everything is vectorised over texels (a few passes over the L values and one
+``nonzero``); no per-texel sort.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..physics.lumitexel import Rig
+
+PRIORITY_SEED = 20240611  # fixed LED priorities: the selection is reproducible
+
+
+@dataclass(frozen=True)
+class LedTables:
+    """Per-rig tables of the selection.
+
+    Attributes
+    ----------
+    neighbours : (L, k) int32, for each LED the k nearest LEDs (itself first), by distance in mm
+    priority : (L,) float64 in [0, 1), the spread priorities
+    """
+
+    neighbours: np.ndarray
+    priority: np.ndarray
+
+    @classmethod
+    def build(cls, rig: Rig, k: int) -> "LedTables":
+        from scipy.spatial import cKDTree
+
+        pos = np.asarray(rig.led_positions_mm, np.float64)
+        k = min(int(k), pos.shape[0])
+        _, nb = cKDTree(pos).query(pos, k=k)
+        nb = np.asarray(nb, np.int32).reshape(pos.shape[0], k)
+        priority = np.random.default_rng(PRIORITY_SEED).random(pos.shape[0])
+        return cls(neighbours=nb, priority=priority)
+
+
+@dataclass
+class Selection:
+    """LED subsets per texel: ``index`` (N, K) int and ``valid`` (N, K) bool (padding is invalid)."""
+
+    index: np.ndarray
+    valid: np.ndarray
+
+
+def _slots(N, r, c, k, fill):
+    """Scatter the (row-sorted) picks ``(r, c)`` into (N, k) slots; unfilled slots get ``fill``, invalid."""
+    counts = np.bincount(r, minlength=N)
+    start = np.cumsum(counts) - counts
+    slot = np.arange(r.size) - start[r]
+    keep = slot < k
+    idx = np.repeat(fill[:, None], k, axis=1)
+    valid = np.zeros((N, k), bool)
+    idx[r[keep], slot[keep]] = c[keep]
+    valid[r[keep], slot[keep]] = True
+    return idx, valid
+
+
+def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[int, ...], tau: float):
+    """Nested LED subsets per texel, one per entry of ``k_spread``.
+
+    Parameters
+    ----------
+    y : (N, L) specular lumitexel, device units (non-negative)
+    tables : :class:`LedTables` of the rig
+    k_core : LEDs around the peak (at most ``tables.neighbours.shape[1]``)
+    k_spread : target sizes of the spread subsets, ascending (coarse, ..., fine)
+    tau : candidate threshold relative to the texel's maximum, e.g. 0.01
+
+    Returns
+    -------
+    list of :class:`Selection`, one per ``k_spread`` entry; subset ``i`` has
+    ``k_core + k_spread[i]`` slots, the core first (nearest the peak first).  A
+    texel with fewer candidates than ``k_spread[i]`` gets them all and invalid
+    padding.
+    """
+    N, L = y.shape
+    rows = np.arange(N)
+    peak = np.argmax(y, axis=1)
+    ymax = y[rows, peak]
+    k_core = min(int(k_core), tables.neighbours.shape[1])
+    core = tables.neighbours[peak, :k_core]  # (N, k_core)
+    cand = y > (tau * ymax)[:, None].astype(y.dtype)
+    cand[rows[:, None], core] = False
+    n_cand = np.maximum(np.add.reduce(cand.view(np.uint8), axis=1, dtype=np.int64), 1)
+    prio = tables.priority.astype(np.float32)
+    p = [np.minimum(int(k) / n_cand, 1.0).astype(np.float32) for k in k_spread]
+    # the largest subset in one pass over (N, L); the smaller ones are its picks with lower priority
+    pick = np.less(prio[None, :], p[-1][:, None])
+    np.logical_and(pick, cand, out=pick)
+    r, c = np.divmod(np.flatnonzero(pick), L)  # row-major, as np.nonzero but much faster
+    out = []
+    for ks, pk in zip(k_spread, p):
+        keep = prio[c] < pk[r]
+        spread, sval = _slots(N, r[keep], c[keep], int(ks), peak)
+        out.append(
+            Selection(
+                index=np.concatenate([core, spread], axis=1),
+                valid=np.concatenate([np.ones((N, k_core), bool), sval], axis=1),
+            )
+        )
+    return out
