@@ -374,3 +374,52 @@ def test_valid_scan_still_loads(scan_dir):
     """Control: the unbroken fixture scan loads and ingests, so each case above fails for its one defect."""
     m = ingest(scan_dir, resolution=RES, progress=False)
     assert m.mask.all() and not m.warnings
+
+
+# ---------------------------------------------------------------- CLI
+def _cli(capsys, *args):
+    from svbrdf_tool.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(list(args))
+    out, err = capsys.readouterr()
+    return e.value.code, err
+
+
+@pytest.fixture
+def recon_dir(tmp_path):
+    """A tiny SVBRDF maps folder, so ``svbrdf-tool validate RECON SCAN`` gets as far as reading the scan."""
+    from svbrdf_tool.svbrdf import SVBRDF
+
+    R = 4
+    z = np.zeros((R, R, 3), np.float32)
+    n = z.copy()
+    n[..., 2] = 1
+    t = z.copy()
+    t[..., 0] = 1
+    sv = SVBRDF(diffuse_albedo=z + 0.5, specular_albedo=z + 0.1, normal=n, tangent=t,
+                roughness=np.full((R, R, 2), 0.2, np.float32), mask=np.ones((R, R), bool))
+    sv.save(tmp_path / "recon", previews=False)
+    return tmp_path / "recon"
+
+
+@pytest.mark.parametrize(
+    "breakage,fragment",
+    [
+        (lambda d: os.remove(d / "frames/p00_e0.tif"), "p00_e0.tif: frame file not found"),
+        (lambda d: edit_manifest(d, lambda m: m["captures"][0]["frames"][0].update(file="../x.tif")), "leaves the scan folder"),
+        (lambda d: (d / "scan.json").write_text("{"), "malformed JSON"),
+        (lambda d: edit_manifest(d, lambda m: m.update(device="builtin:nope")), "unknown device preset"),
+        (lambda d: edit_manifest(d, lambda m: m["patterns"].update(sha256="0" * 64)), "does not match"),
+        (lambda d: edit_manifest(d, lambda m: m["captures"].pop()), "pattern count mismatch"),
+        (lambda d: (d / "frames/p00_e1.tif").write_bytes((d / "frames/p00_e1.tif").read_bytes()[:3000]), "cannot read pixels"),
+    ],
+)
+def test_cli_one_line_exit_2(scan_dir, recon_dir, capsys, breakage, fragment):
+    """Through the console entry point: exit status 2, one line ``error: <file>: <problem>``, no traceback."""
+    breakage(scan_dir)
+    code, err = _cli(capsys, "validate", str(recon_dir), str(scan_dir), "--capture", "0", "-q")
+    lines = [l for l in err.strip().splitlines() if not l.startswith("libpng")]
+    assert code == 2, err
+    assert len(lines) == 1 and lines[0].startswith("error: ") and fragment in lines[0], err
+    assert "Traceback" not in err

@@ -184,3 +184,27 @@ def test_roundtrip_simulator_procedural_material(tmp_path):
     med, p95 = simulator_roundtrip(tmp_path / "scan", 16, material="brushed", resolution=16)
     assert med <= MEDIAN_RTOL, f"median relative error {med}"
     assert p95 <= P95_RTOL, f"95th percentile relative error {p95}"
+
+
+@pytest.mark.slow
+def test_noisy_scan_with_dark_frame(tmp_path):
+    """The simulator's default sensor (shot + read noise, 3-frame auto brackets) plus a dark current and frame.
+
+    Not a round trip to 1 %: the noise is real.  The long frames sit near 0.8 of full scale
+    (16,000 e-: 0.8 % shot noise per pixel), so after the merge and the 4-pixel bilinear
+    average the median |relative error| should be ~0.5 %; tolerance 2 %.  The dark
+    subtraction must leave no bias: the median signed error within +-0.3 %.
+    """
+    dev = load_device("builtin:lightstage-mini")
+    sv = smooth_svbrdf(dev, RES)
+    root = tmp_path / "scan"
+    simulate(root, maps=sv, device="builtin:lightstage-mini", n_patterns=N_PATTERNS, noise=True, dark=True, seed=5,
+             camera_scale=CAMERA_SCALE, workers=1, chunk=CHUNK, progress=False)
+    scan = load_scan(root)
+    assert scan.dark is not None and all(len(c.frames) >= 3 for c in scan.captures)
+    ref = render_texel_measurements(sv, scan.device, scan.patterns, chunk=CHUNK)
+    m = ingest(root, resolution=RES, progress=False)
+    valid = m.mask.ravel()
+    rel = (m.rgb[valid] - ref[valid]) / ref[valid]
+    assert np.median(np.abs(rel)) <= 0.02
+    assert abs(np.median(rel)) <= 0.003
