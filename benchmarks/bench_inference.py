@@ -114,7 +114,7 @@ def profile_last_layer(model_bytes, m, threads):
             node = e["name"][: -len("_kernel_time")]
             if "specular_y" in node:
                 kern["last_specular_gemm"] += e["dur"]
-            elif "specular_exp" in node:
+            elif "specular_expm1" in node:
                 kern["last_specular_expm1"] += e["dur"]
             elif "diffuse_y" in node:
                 kern["last_diffuse_gemm"] += e["dur"]

@@ -13,7 +13,8 @@ The graph (standard ONNX operators only, opset 18):
                       append z_e and idx to two sequences
     z [N, D] = ScatterND(zeros, ConcatFromSequence(idx), ConcatFromSequence(z_e))
     z --latent transform (Gemm, LeakyRelu, ...)--> h; diffuse = h W_d + b_d,
-      specular = expm1(h W_s + b_s)                      (the last layer split in two)
+      specular = expm1(h W_s + b_s)                      (the last layer split in two;
+                                                          expm1(2a) = tanh(a) (e^a e^a + 1), a = y / 2)
 
 So each row runs exactly one decoder, chosen in the graph from that row's own
 gating output: nothing is fixed at export time.  The shared latent transform runs
@@ -155,10 +156,24 @@ def _log1p(g: _Graph, v):
     return g.op("Where", [g.op("Equal", [d, zero]), v, ratio], "log1p")
 
 
-def _expm1(g: _Graph, y):
-    """exp(y) - 1 (absolute error <= 2^-23 max(1, e^y), see docs/inference.md)."""
+def _expm1_of_double(g: _Graph, a):
+    """expm1(2 a) = tanh(a) (exp(a)^2 + 1), accurate to ~5e-7 relative for every a (no cancellation).
+
+    ``exp(y) - 1`` in float32 loses everything below 6e-8 absolute (a specular
+    lumitexel peaking at 1e-4 device units would be 6e-4 off); this form costs two
+    transcendental passes (Tanh, Exp) and three products over the (N, L) values.
+    Overflows only for a > 44 (specular values > 1e38).
+    """
     one = g.const(g.name("one"), np.float32(1))
-    return g.op("Sub", [g.op("Exp", [y], "specular_exp"), one], "specular_expm1")
+    t = g.op("Tanh", [a], "specular_expm1_tanh")
+    ea = g.op("Exp", [a], "specular_expm1_exp")
+    u1 = g.op("Add", [g.op("Mul", [ea, ea], "specular_expm1_sq"), one], "specular_expm1_add")
+    return g.op("Mul", [t, u1], "specular_expm1")
+
+
+def _specular(g: _Graph, h, W, b):
+    """expm1(h W + b): a Gemm with alpha = beta = 1/2 gives a = y / 2 exactly (power-of-two scaling)."""
+    return _expm1_of_double(g, g.op("Gemm", [h, W, b], "specular_y", alpha=0.5, beta=0.5))
 
 
 def _gating(g: _Graph, x, w, N1):
@@ -280,16 +295,16 @@ def _latent_transform(g: _Graph, z, w, specular_leds: bool):
     Ws, bs = g.const(f"latent.{i}.W_specular", W[:, G:]), g.const(f"latent.{i}.b_specular", b[G:])
     diffuse = g.op("Gemm", [h, Wd, bd], "diffuse_y")
     if not specular_leds:
-        return diffuse, _expm1(g, g.op("Gemm", [h, Ws, bs], "specular_y"))
+        return diffuse, _specular(g, h, Ws, bs)
     # If(specular_leds is empty): all LEDs, else only the listed ones (columns gathered).
     t = _Graph("all_leds.")
-    y_all = _expm1(t, t.op("Gemm", [h, Ws, bs], "specular_y"))
+    y_all = _specular(t, h, Ws, bs)
     then_graph = helper.make_graph(t.nodes, "all_leds", [], [helper.make_tensor_value_info(y_all, TensorProto.FLOAT, None)],
                                    t.inits)
     s = _Graph("some_leds.")
     Wsub = s.op("Gather", [Ws, INPUT_SPECULAR_LEDS], "W_sub", axis=1)
     bsub = s.op("Gather", [bs, INPUT_SPECULAR_LEDS], "b_sub", axis=0)
-    y_sub = _expm1(s, s.op("Gemm", [h, Wsub, bsub], "specular_y"))
+    y_sub = _specular(s, h, Wsub, bsub)
     else_graph = helper.make_graph(s.nodes, "some_leds", [], [helper.make_tensor_value_info(y_sub, TensorProto.FLOAT, None)],
                                    s.inits)
     empty = g.op("Equal", [g.op("Size", [INPUT_SPECULAR_LEDS]), g.const("leds.zero", np.array(0, np.int64))], "all")

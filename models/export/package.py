@@ -63,9 +63,11 @@ def _np_reference(w, m):
     return y[:, :G], np.expm1(y[:, G:]), expert, top2[:, 1] - top2[:, 0]
 
 
-def self_check(model_bytes: bytes, w: dict, n_rows: int = 512, seed: int = 0) -> dict:
+def self_check(model_bytes: bytes, w: dict, n_rows: int = 512, seed: int = 0, probe: np.ndarray | None = None) -> dict:
     """Run the serialised graph in ONNX Runtime against the float64 reference; raises on a mismatch.
 
+    Rows: ``n_rows`` measurements spread over the network's calibrated input range,
+    plus ``probe`` (e.g. :func:`svbrdf_tool.export.probe.simulated_measurements`).
     Returns ``{"rows", "experts_reached", "max_rel_diffuse", "max_rel_specular"}``.
     """
     import onnxruntime as ort
@@ -75,6 +77,9 @@ def self_check(model_bytes: bytes, w: dict, n_rows: int = 512, seed: int = 0) ->
     # measurements spread over the calibrated range: log1p(m * in_scale) ~ in_mean + in_std * N(0, 1.5^2)
     t = w["in_mean"] + w["in_std"] * rng.standard_normal((n_rows, K)) * 1.5
     m = (np.expm1(np.maximum(t, 0)) / w["in_scale"]).astype(np.float32)
+    if probe is not None:
+        m = np.concatenate([m, np.asarray(probe, np.float32)])
+    n_rows = len(m)
     so = ort.SessionOptions()
     so.log_severity_level = 3
     sess = ort.InferenceSession(model_bytes, so, providers=["CPUExecutionProvider"])
@@ -155,7 +160,8 @@ def _metadata(card: dict) -> dict:
 
 
 def write_package(out_dir, weights: dict, patterns: np.ndarray, *, name: str, device: dict, seed: int,
-                  training: dict, overwrite: bool = False, notes: str | None = None) -> dict:
+                  training: dict, overwrite: bool = False, notes: str | None = None,
+                  probe: np.ndarray | None = None) -> dict:
     """Build, check and write ``out_dir`` (model.onnx, patterns.npy, card.json); returns the card.
 
     Parameters
@@ -169,6 +175,8 @@ def write_package(out_dir, weights: dict, patterns: np.ndarray, *, name: str, de
     training : dict
         Provenance: ``command`` (required), ``config``, ``steps``, ``samples``,
         ``wall_time_s``, ``validation`` (see schemas/card.schema.json).
+    probe : (M, K) array, optional
+        Extra measurements for the self-check (:func:`self_check`).
     """
     from ..schema import validate
 
@@ -187,7 +195,7 @@ def write_package(out_dir, weights: dict, patterns: np.ndarray, *, name: str, de
     model = build_model(w, metadata=_metadata(card))
     check_model(model)
     data = model.SerializeToString()
-    check = self_check(data, w)
+    check = self_check(data, w, probe=probe)
     card["onnx"] = {"file": "model.onnx", "sha256": hashlib.sha256(data).hexdigest(), "opset": OPSET,
                     "size_bytes": len(data)}
     card["training"] = {**card["training"], "export_check": check}
@@ -289,7 +297,23 @@ def export_run(run_dir, out_dir, name: str | None = None, overwrite: bool = Fals
         raise InputError("training card has no integer seed", card_path)
     name = name or Path(out_dir).name
     return write_package(out_dir, weights, patterns, name=name, device=device, seed=seed,
-                         training=training_provenance(run_card, run_config), overwrite=overwrite)
+                         training=training_provenance(run_card, run_config), overwrite=overwrite,
+                         probe=_device_probe(device, patterns))
+
+
+def _device_probe(device: dict, patterns, n: int = 512):
+    """Simulated measurements on the run's device when it is a built-in preset with that fingerprint, else None."""
+    from ..device import load_device
+    from ..errors import SvbrdfError
+    from .probe import simulated_measurements
+
+    try:
+        dev = load_device(f"builtin:{device.get('name')}")
+    except SvbrdfError:
+        return None
+    if dev.fingerprint != device["fingerprint"]:
+        return None
+    return simulated_measurements(dev, patterns, n, np.random.default_rng(1))
 
 
 def package_size_bytes(model_dir) -> int:

@@ -193,3 +193,21 @@ def test_bad_weights_are_refused(mutate, message):
     mutate(w)
     with pytest.raises(WeightsError, match=message):
         check_weights(w)
+
+
+def test_expm1_is_accurate_for_small_and_large_values():
+    """float32 exp(y) - 1 loses values below 6e-8 absolute; the graph's expm1 stays ~5e-7 relative everywhere."""
+    rng = np.random.default_rng(9)
+    y = np.array([1e-7, -3e-6, 1e-4, 0.02, -0.5, 1.0, 6.0, 12.0], np.float32)
+    L = y.size
+    w = random_weights(rng, K=1, n=1, G=1, L=L, D=1, dec_hidden=(), latent_hidden=())
+    w["in_mean"][:] = 0
+    w["in_std"][:] = 1
+    w["in_scale"][:] = 1
+    w["decoders"] = [[(np.ones((1, 1), np.float32), np.zeros(1, np.float32))]]
+    # latent z = log1p(1) = ln 2 for measurement 1; last layer: y_l = z * (y_l / ln 2)
+    w["latent"] = [(np.concatenate([[0.0], y / np.log(2)]).astype(np.float32)[None, :], np.zeros(1 + L, np.float32))]
+    sess = _session(build_model(w))
+    out = _run(sess, np.ones((1, 1), np.float32))
+    yy = (np.float32(np.log1p(1.0)) * w["latent"][0][0][0, 1:]).astype(np.float64)
+    np.testing.assert_allclose(out["specular"][0], np.expm1(yy), rtol=2e-6)
