@@ -403,6 +403,16 @@ def recon_dir(tmp_path):
     return tmp_path / "recon"
 
 
+def _corrupt_png_frame(d):
+    rng = np.random.default_rng(3)
+    path = d / "frames/p00_e1.png"
+    write_png16(path, rng.uniform(0.1, 0.3, (CAMERA_PX, CAMERA_PX, 3)))
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 64] = bytes(64)
+    path.write_bytes(bytes(data))
+    edit_manifest(d, lambda m: m["captures"][0]["frames"][1].update(file="frames/p00_e1.png"))
+
+
 @pytest.mark.parametrize(
     "breakage,fragment",
     [
@@ -413,13 +423,17 @@ def recon_dir(tmp_path):
         (lambda d: edit_manifest(d, lambda m: m["patterns"].update(sha256="0" * 64)), "does not match"),
         (lambda d: edit_manifest(d, lambda m: m["captures"].pop()), "pattern count mismatch"),
         (lambda d: (d / "frames/p00_e1.tif").write_bytes((d / "frames/p00_e1.tif").read_bytes()[:3000]), "cannot read pixels"),
+        (lambda d: _corrupt_png_frame(d), "p00_e1.png: cannot read pixels"),  # libpng's own stderr line held back
     ],
 )
-def test_cli_one_line_exit_2(scan_dir, recon_dir, capsys, breakage, fragment):
-    """Through the console entry point: exit status 2, one line ``error: <file>: <problem>``, no traceback."""
+def test_cli_one_line_exit_2(scan_dir, recon_dir, capfd, breakage, fragment):
+    """Through the console entry point: exit status 2, one line ``error: <file>: <problem>``, no traceback.
+
+    ``capfd`` (file-descriptor capture) also sees what C libraries print on fd 2.
+    """
     breakage(scan_dir)
-    code, err = _cli(capsys, "validate", str(recon_dir), str(scan_dir), "--capture", "0", "-q")
-    lines = [l for l in err.strip().splitlines() if not l.startswith("libpng")]
+    code, err = _cli(capfd, "validate", str(recon_dir), str(scan_dir), "--capture", "0", "-q")
+    lines = err.strip().splitlines()
     assert code == 2, err
     assert len(lines) == 1 and lines[0].startswith("error: ") and fragment in lines[0], err
     assert "Traceback" not in err
