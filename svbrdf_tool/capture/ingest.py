@@ -29,6 +29,14 @@ from .rectify import sample_footprint, texel_sampler
 from .scan import Scan, load_scan
 
 
+def physical_memory_bytes() -> int | None:
+    """Physical memory of this machine in bytes (None where the OS does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
 @dataclass(eq=False)
 class Measurements:
     """Per-texel measurements of a scan in device units.
@@ -151,6 +159,15 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
     else:
         scan = load_scan(scan_dir, patterns=patterns, device=device)
     dev = scan.device
+    if not isinstance(resolution, bool) and isinstance(resolution, (int, np.integer)) and resolution > 0:
+        need = int(resolution) ** 2 * scan.n_patterns * 3 * 4
+        have = physical_memory_bytes()
+        if have is not None and need > have:
+            raise InputError(
+                f"{resolution}x{resolution} texels x {scan.n_patterns} patterns need {need / 2**30:.1f} GiB for the "
+                f"measurements, more than this machine's {have / 2**30:.1f} GiB; use a lower resolution",
+                scan.manifest_path,
+            )
     timings = {"load": time.perf_counter() - t_start, "geometry": 0.0, "read": 0.0, "merge": 0.0, "rectify": 0.0}
     t_geo = time.perf_counter()
     sampler = texel_sampler(dev, resolution)

@@ -365,6 +365,15 @@ def test_bad_resolution(scan_dir):
         refused(InputError, lambda: ingest(scan_dir, resolution=r, progress=False), "resolution")
 
 
+def test_output_larger_than_memory_refused_before_allocating(scan_dir, monkeypatch):
+    import importlib
+
+    ingest_module = importlib.import_module("svbrdf_tool.capture.ingest")  # the module (the package's `ingest` is the function)
+    monkeypatch.setattr(ingest_module, "physical_memory_bytes", lambda: 1 << 20)  # pretend 1 MiB of RAM
+    refused(InputError, lambda: ingest(scan_dir, resolution=256, progress=False), "scan.json", "256x256 texels x 2 patterns",
+            "use a lower resolution")
+
+
 def test_every_error_is_an_svbrdf_error():
     """The classes the CLI turns into one line and exit status 2."""
     assert issubclass(InputError, SvbrdfError) and issubclass(MismatchError, SvbrdfError)
