@@ -57,12 +57,14 @@ def _random_weights(rng, K, n, G, L, D, dec_hidden, gate_hidden, latent_hidden, 
 
 
 def load_weights(model_dir: Path, rng):
+    """``(weights, patterns or None, description)``."""
     if (model_dir / "model.onnx").is_file():
         import onnx
 
         from svbrdf_tool.export.graph import weights_from_model
 
-        return weights_from_model(onnx.load(str(model_dir / "model.onnx"))), f"{model_dir} (trained)"
+        patterns = np.load(model_dir / "patterns.npy")
+        return weights_from_model(onnx.load(str(model_dir / "model.onnx"))), patterns, f"{model_dir} (trained)"
     from svbrdf_tool.device import load_device
 
     cfg = json.loads((ROOT / "svbrdf_tool/training/configs/default.json").read_text())
@@ -70,7 +72,7 @@ def load_weights(model_dir: Path, rng):
     a = cfg["arch"]
     w = _random_weights(rng, cfg["n_patterns"], cfg["n_experts"], dev.n_groups, dev.n_leds, a["latent_dim"],
                         a["decoder_hidden"], a["gating_hidden"], a["latent_hidden"], a["leaky_slope"])
-    return w, "default config sizes, random weights (models/default not found)"
+    return w, None, "default config sizes, random weights (models/default not found)"
 
 
 def bench_inputs(w, rows, rng):
@@ -132,18 +134,30 @@ def main(argv=None):
     ap.add_argument("--model", type=Path, default=ROOT / "models" / "default")
     ap.add_argument("--no-torch", action="store_true")
     ap.add_argument("--subset", type=int, nargs="*", default=[768, 3072], help="specular_leds sizes M to time")
+    ap.add_argument("--ranks", type=int, nargs="*", default=[128, 256],
+                    help="truncated-SVD ranks of the last layer's specular part to time and check")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args(argv)
 
     import onnxruntime as ort
 
     from svbrdf_tool.export.graph import build_model
-    from svbrdf_tool.export.hostside import HostSideRouting, build_all_experts_model, flop_counts
+    from svbrdf_tool.export.hostside import (HostSideRouting, build_all_experts_model, build_lowrank_model,
+                                             flop_counts, lowrank_factors)
     from svbrdf_tool.inference.session import session_options
 
     rng = np.random.default_rng(0)
-    w, source = load_weights(args.model, rng)
-    m = bench_inputs(w, args.rows, rng)
+    w, patterns, source = load_weights(args.model, rng)
+    truth = None
+    if patterns is not None:  # a trained model: simulated scans of random materials (distinct rows, tiled)
+        from svbrdf_tool.device import load_device
+        from svbrdf_tool.export.probe import simulated_batch
+
+        probe_m, probe_d, probe_s = simulated_batch(load_device("builtin:lightstage-12288"), patterns, 4096, rng)
+        m = probe_m[rng.integers(0, len(probe_m), args.rows)]
+        truth = (probe_m[:512], probe_d[:512], probe_s[:512])
+    else:
+        m = bench_inputs(w, args.rows, rng)
     factory = lambda data: ort.InferenceSession(data, session_options(args.threads), providers=["CPUExecutionProvider"])
     single_bytes = build_model(w).SerializeToString()
     single = factory(single_bytes)
@@ -183,6 +197,30 @@ def main(argv=None):
         sub = single.run(["specular"], {"measurements": m[:512], "specular_leds": leds})[0]
         subset_err[M] = float(np.max(np.abs(sub - full[:, leds]) / np.maximum(np.abs(full).max(1, keepdims=True), 1e-30)))
 
+    lowrank = {}
+    probe = truth[0] if truth is not None else m[:512]
+    full_out = single.run(None, {"measurements": probe})
+    H = w["latent"][-1][0].shape[0]
+    for r in args.ranks:
+        sess = factory(build_lowrank_model(w, r).SerializeToString())
+        res[f"low-rank last layer, rank {r}"] = time_variant(lambda x: sess.run(None, {"measurements": x}), m,
+                                                              args.chunk, args.repeats)
+        spec = sess.run(["specular"], {"measurements": probe})[0]
+        ref = full_out[1]
+        rel = np.abs(spec - ref).max(1) / np.maximum(np.abs(ref).max(1), 1e-30)
+        log_rms = float(np.sqrt(np.mean((np.log1p(np.maximum(spec, 0)) - np.log1p(np.maximum(ref, 0))) ** 2)))
+        _, _, S = lowrank_factors(w, r)
+        lowrank[r] = {"max_rel_vs_full": float(rel.max()), "median_rel_vs_full": float(np.median(rel)),
+                      "log1p_rms_vs_full": log_rms, "energy_kept": float((S[:r] ** 2).sum() / (S ** 2).sum()),
+                      "macs_last_layer": H * r + r * L}
+    net_err = None
+    if truth is not None:  # the network's own error on simulated scans (same measure as above)
+        ref = full_out[1]
+        net_err = {"log1p_rms_vs_truth": float(np.sqrt(np.mean((np.log1p(np.maximum(ref, 0)) -
+                                                                  np.log1p(truth[2])) ** 2))),
+                   "median_rel_vs_truth": float(np.median(np.abs(ref - truth[2]).max(1) /
+                                                          np.maximum(truth[2].max(1), 1e-30)))}
+
     print()
     for k, v in res.items():
         print(f"{k:42s} {v:9.0f} rows/s   ({args.rows / v:6.1f} s per {args.rows} rows)")
@@ -204,10 +242,19 @@ def main(argv=None):
         r = res[f"single graph, specular_leds M = {M}"] / res["single graph"]
         print(f"specular_leds M = {M}: {r:.2f}x the full graph's rows/s, max deviation from the full output's "
               f"columns {err:.1e} (relative to each row's maximum)")
+    for r, v in lowrank.items():
+        print(f"low-rank {r}: {res[f'low-rank last layer, rank {r}'] / res['single graph']:.2f}x the full graph's "
+              f"rows/s ({v['macs_last_layer'] / (H * L):.0%} of the last layer's multiply-adds), singular-value energy "
+              f"kept {v['energy_kept']:.6f}; vs the full output: max rel {v['max_rel_vs_full']:.1e}, median rel "
+              f"{v['median_rel_vs_full']:.1e}, log1p RMS {v['log1p_rms_vs_full']:.2e}")
+    if net_err:
+        print(f"the network itself vs the true lumitexels of the same rows: log1p RMS "
+              f"{net_err['log1p_rms_vs_truth']:.2e}, median rel {net_err['median_rel_vs_truth']:.1e}")
     if args.json:
         args.json.write_text(json.dumps({"rows_per_s": res, "flop_ratio": ratio, "speedup": speedup,
                                          "single_vs_host": vs_host, "last_layer_share": shares,
                                          "subset_error": subset_err, "flops": flops, "source": source,
+                                         "lowrank": lowrank, "network_error": net_err,
                                          "rows": args.rows, "chunk": args.chunk, "threads": args.threads}, indent=1))
     return 0
 

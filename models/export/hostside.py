@@ -7,6 +7,9 @@
 - :func:`build_all_experts_model`: one graph that runs every decoder on every row
   (batched MatMul over the stacked [n, in, out] weights) and then picks the top-1
   latent (GatherND); the latent transform still runs once per row.
+- :func:`build_lowrank_model`: the one graph with the latent transform's specular
+  columns factorised by a truncated SVD (``h W_s ~ (h U_r S_r) V_r^T``): a candidate
+  for spending less in the 12,288-wide last layer, measured in the benchmark.
 - :func:`flop_counts`: multiply-add counts per row of each part (x 2 = FLOPs).
 - :func:`torch_model_from_weights`: a :class:`~svbrdf_tool.training.models.CaptureNet`
   holding an ``export_weights()`` dict (identity BatchNorm), for torch-eager timings
@@ -19,7 +22,7 @@ import numpy as np
 from onnx import TensorProto, helper
 
 from .graph import (INPUT_MEASUREMENTS, INPUT_POSITION, IR_VERSION, OPSET, OUTPUTS, _decoder_bank, _gating,
-                    _Graph, _latent_transform, _log1p, _mlp, check_weights)
+                    _Graph, _latent_transform, _log1p, _mlp, _specular, check_weights)
 
 
 def flop_counts(weights: dict) -> dict:
@@ -140,6 +143,36 @@ def build_routed_model(weights: dict):
     for src, dst in zip((d, s, expert, gate), OUTPUTS):
         g.nodes.append(helper.make_node("Identity", [src], [dst], name=f"out_{dst}"))
     return _model(g, "routed", _inputs(w), _outputs(w))
+
+
+def lowrank_factors(weights: dict, rank: int):
+    """``(A [H, r], B [r, L])`` with ``A B`` the best rank-r approximation of the specular columns W_s [H, L]."""
+    w = check_weights(weights)
+    W = w["latent"][-1][0][:, w["n_groups"]:].astype(np.float64)
+    U, S, Vt = np.linalg.svd(W, full_matrices=False)
+    r = int(rank)
+    return (U[:, :r] * S[:r]).astype(np.float32), Vt[:r].astype(np.float32), S
+
+
+def build_lowrank_model(weights: dict, rank: int):
+    """The routed graph with the last layer's specular part replaced by its rank-``rank`` factorisation."""
+    w = check_weights(weights)
+    A, B, _ = lowrank_factors(w, rank)
+    g = _Graph()
+    x, N1 = _normalise(g, w)
+    expert, gate = _gating(g, x, w, N1)
+    z = _decoder_bank(g, x, expert, w, N1)
+    slope, G = w["leaky_slope"], w["n_groups"]
+    layers = w["latent"]
+    names = [(g.const(f"latent.{i}.W", W), g.const(f"latent.{i}.b", b)) for i, (W, b) in enumerate(layers[:-1])]
+    h = g.op("LeakyRelu", [_mlp(g, z, names, slope)], "act", alpha=slope) if names else z
+    W, b = layers[-1]
+    d = g.op("Gemm", [h, g.const("Wd", W[:, :G]), g.const("bd", b[:G])], "diffuse_y")
+    t = g.op("MatMul", [h, g.const("A", A)], "specular_y_lowrank")
+    s = _specular(g, t, g.const("B", B), g.const("bs", b[G:]))
+    for src, dst in zip((d, s, expert, gate), OUTPUTS):
+        g.nodes.append(helper.make_node("Identity", [src], [dst], name=f"out_{dst}"))
+    return _model(g, f"lowrank_{rank}", _inputs(w), _outputs(w))
 
 
 class HostSideRouting:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_D_MAX, RHO_S_MAX, Rig, full_lumitexel
+from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_D_MAX, RHO_S_MAX, Rig, full_lumitexel, lumitexels
 
 
 def random_materials(rng, n: int, sample_size_mm=(200.0, 200.0), max_tilt_deg: float = 45.0):
@@ -42,3 +42,19 @@ def simulated_measurements(device, patterns, n: int, rng, chunk: int = 2048) -> 
         sl = slice(s, min(s + chunk, n))
         out[sl] = full_lumitexel(rig, *(a[sl] for a in mats)) @ P.T
     return out
+
+
+def simulated_batch(device, patterns, n: int, rng, chunk: int = 2048):
+    """``(measurements (n, K), diffuse (n, G), specular (n, L))`` float32: inputs and their true lumitexels."""
+    rig = Rig.from_device(device)
+    P = np.asarray(patterns, np.float32)
+    mats = [a.astype(np.float32) for a in random_materials(rng, n, device.sample_size_mm)]
+    m = np.empty((n, P.shape[0]), np.float32)
+    d = np.empty((n, device.n_groups), np.float32)
+    s = np.empty((n, device.n_leds), np.float32)
+    for a in range(0, n, chunk):
+        sl = slice(a, min(a + chunk, n))
+        part = [v[sl] for v in mats]
+        d[sl], s[sl] = lumitexels(rig, *part)
+        m[sl] = full_lumitexel(rig, *part) @ P.T
+    return m, d, s
