@@ -175,3 +175,19 @@ def test_trained_tiny_run_exports_through_cli(tmp_path):
     rows = np.concatenate([np.flatnonzero(e_all == e)[:8] for e in used])
     _compare(model, net, m[rows])
     net.check(load_device(cfg.device), net.patterns_sha256)
+
+
+def test_export_cli_refuses_bad_run_dirs(tmp_path, capsys):
+    from svbrdf_tool.cli import main
+
+    with pytest.raises(SystemExit) as ex:
+        main(["export-onnx", str(tmp_path / "nope"), "-o", str(tmp_path / "pkg")])
+    assert ex.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: {tmp_path / 'nope'}: training run folder not found"
+    (tmp_path / "half").mkdir()
+    (tmp_path / "half" / "card.json").write_text("{}")
+    with pytest.raises(SystemExit) as ex:
+        main(["export-onnx", str(tmp_path / "half"), "-o", str(tmp_path / "pkg")])
+    assert ex.value.code == 2 and "model.pt missing" in capsys.readouterr().err
+    assert not (tmp_path / "pkg").exists()
