@@ -30,15 +30,17 @@ def _counts(ctx, param, value):
               help="# at which the top-k and position ablations run (0: skip them).")
 @click.option("--max-minutes", type=click.FloatRange(min=0.1), default=30.0, show_default=True,
               help="Wall-clock budget; runs not started by then are reported as not run.")
+@click.option("--seed", type=int, default=None, help="Override the base config's seed (replicates).")
 def command(out_dir, doc_path, config, pattern_counts, n_experts, main_steps, ae_steps, ablation_patterns,
-            max_minutes):
+            max_minutes, seed):
     """Train MoE, MoE/2, LDAE, LDAE(2x) and PCA at each # on the small device and compare validation losses."""
     try:
         from ..training.evaluation import run_evaluation
     except ImportError as e:
         raise click.ClickException(f"evaluation needs torch (pip install 'svbrdf-tool[train]'): {e}")
     summary = run_evaluation(out_dir, doc_path, config, pattern_counts, n_experts, main_steps, ae_steps,
-                             ablation_patterns or None, max_minutes, log=lambda m: click.echo(m, err=True))
+                             ablation_patterns or None, max_minutes, log=lambda m: click.echo(m, err=True),
+                             seed=seed)
     for r in summary["results"]:
         v = f"{r['val_loss']:.4g}" if r["status"] == "ok" else r["status"]
         click.echo(f"# = {r['n_patterns']:2d}  {r['method']:<13} {v}")

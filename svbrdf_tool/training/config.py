@@ -18,6 +18,7 @@ from .data import DataConfig
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 PATTERN_SOURCES = ("learned", "pca")
+PATTERN_INITS = ("random", "pca")
 LOSS_MODES = ("exact", "topk")
 
 
@@ -76,6 +77,9 @@ class TrainConfig:
     """torch.compile the lumitexel synthesis (about 5x faster at 12,288 LEDs; ~20 s to compile)."""
     patterns: str = "learned"
     """``learned`` (the pattern layer trains) or ``pca`` (fixed PCA patterns, the baseline)."""
+    pattern_init: str = "random"
+    """Initial learned patterns: ``random`` (uniform in about [0.12, 0.88]) or ``pca`` (the PCA
+    baseline's patterns, then trained); ignored for ``patterns = pca``."""
     val_every: int = 250
     """Validation every this many steps (and at the end of each phase)."""
     checkpoint_minutes: float = 3.0
@@ -127,7 +131,9 @@ def _check(cfg: TrainConfig, path) -> None:
         raise InputError(f"n_patterns must be an integer in 1..1024, got {cfg.n_patterns!r}", path)
     if cfg.patterns not in PATTERN_SOURCES:
         raise InputError(f"patterns must be one of {', '.join(PATTERN_SOURCES)}, got {cfg.patterns!r}", path)
-    if cfg.patterns == "pca" and cfg.n_patterns % 2:
+    if cfg.pattern_init not in PATTERN_INITS:
+        raise InputError(f"pattern_init must be one of {', '.join(PATTERN_INITS)}, got {cfg.pattern_init!r}", path)
+    if (cfg.patterns == "pca" or cfg.pattern_init == "pca") and cfg.n_patterns % 2:
         raise InputError("pca patterns are split into +/- pairs: n_patterns must be even", path)
     if cfg.loss.mode not in LOSS_MODES:
         raise InputError(f"loss.mode must be one of {', '.join(LOSS_MODES)}, got {cfg.loss.mode!r}", path)

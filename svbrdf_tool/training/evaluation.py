@@ -9,6 +9,7 @@ steps on the same data stream and are scored on the same fixed validation set:
 ``ldae``       one decoder (n = 1, no gating), learned patterns
 ``ldae_2x``    one decoder with about twice the parameters (hidden widths x sqrt 2)
 ``pca``        one decoder on fixed PCA patterns (signed components split into +/- rows)
+``moe_pcainit``, ``ldae_pcainit``  MoE / LDAE whose learned patterns start from the PCA ones
 
 and, at one # (``ablation_patterns``), two ablations of ``moe``: the top-k loss instead of
 the exact loss, and the texel position as an extra input.  The score is the top-1 routed
@@ -37,7 +38,7 @@ from .config import TrainConfig, load_config
 from .data import Sampler, ValidationSet
 from .trainer import Trainer, tune_process
 
-METHODS = ("moe", "moe_half", "ldae", "ldae_2x", "pca")
+METHODS = ("moe", "moe_half", "ldae", "ldae_2x", "pca", "moe_pcainit", "ldae_pcainit")
 ABLATIONS = ("moe_topk", "moe_position")
 LABELS = {
     "moe": "MoE (n experts)",
@@ -45,6 +46,8 @@ LABELS = {
     "ldae": "LDAE",
     "ldae_2x": "LDAE (2x)",
     "pca": "PCA patterns",
+    "moe_pcainit": "MoE, learned from PCA init",
+    "ldae_pcainit": "LDAE, learned from PCA init",
     "moe_topk": "MoE, top-k loss",
     "moe_position": "MoE + position input",
 }
@@ -56,13 +59,15 @@ def method_config(base: TrainConfig, method: str, n_patterns: int, n_experts: in
     kw = dict(n_patterns=n_patterns, n_experts=n_experts, patterns="learned", name=f"{method}-{n_patterns}")
     if method == "moe_half":
         kw["n_experts"] = max(1, n_experts // 2)
-    elif method in ("ldae", "pca"):
+    elif method in ("ldae", "pca", "ldae_pcainit"):
         kw["n_experts"] = 1
     elif method == "ldae_2x":
         kw["n_experts"] = 1
         arch["decoder_hidden"] = [int(round(w * math.sqrt(2))) for w in arch["decoder_hidden"]]
     if method == "pca":
         kw["patterns"] = "pca"
+    if method in ("moe_pcainit", "ldae_pcainit"):
+        kw["pattern_init"] = "pca"
     loss = base.loss
     if method == "moe_topk":
         loss = dataclasses.replace(loss, mode="topk")
@@ -85,10 +90,12 @@ def _decoder_params(cfg: TrainConfig) -> int:
 def run_evaluation(out_dir, doc_path=None, config: str = "eval-mini", pattern_counts=(4, 8, 12, 16),
                    n_experts: int = 8, main_steps: int | None = None, ae_steps: int | None = None,
                    ablation_patterns: int | None = 8, max_minutes: float = 30.0, progress: bool = False,
-                   log=print) -> dict:
+                   log=print, seed: int | None = None) -> dict:
     """Train and score every method; write results (and ``doc_path`` + its plot if given)."""
     t0 = time.perf_counter()
     base = load_config(config)
+    if seed is not None:
+        base = dataclasses.replace(base, seed=int(seed))
     if main_steps is not None:
         base = dataclasses.replace(base, main=dataclasses.replace(base.main, steps=int(main_steps)))
     if ae_steps is not None:
@@ -136,7 +143,7 @@ def run_evaluation(out_dir, doc_path=None, config: str = "eval-mini", pattern_co
             "used_experts": card["gating"]["used_experts"],
         })
     summary = {
-        "config": base.name, "device": {"name": device.name, "fingerprint": device.fingerprint},
+        "config": base.name, "seed": base.seed, "device": {"name": device.name, "fingerprint": device.fingerprint},
         "n_val": len(val), "val_seed": base.data.val_seed, "n_experts": n_experts,
         "ae": {"steps": ae_card["steps"]["ae"], "validation": ae_card["validation"]["ae"],
                "wall_s": ae_card["wall_s"]["ae"]},
@@ -182,7 +189,7 @@ def write_doc(summary: dict, doc_path: Path, pattern_counts, ablation_patterns) 
     for i, m in enumerate(METHODS):
         pts = [(r["n_patterns"], r["val_loss"]) for r in res if r["method"] == m and r["status"] == "ok"]
         if pts:
-            ax.plot(*zip(*pts), "o-", label=LABELS[m].replace("n experts", f"{n} experts")
+            ax.plot(*zip(*pts), "o--" if m.endswith("pcainit") else "o-", label=LABELS[m].replace("n experts", f"{n} experts")
                     .replace("n/2", f"{n // 2}"), color=f"C{i}")
     ax.set_xlabel("# physical patterns")
     ax.set_ylabel("validation loss (Eq. 3, top-1)")
@@ -235,7 +242,8 @@ def write_doc(summary: dict, doc_path: Path, pattern_counts, ablation_patterns) 
         f"- One latent autoencoder pre-trained once ({summary['ae']['steps']} steps, validation loss"
         f" {summary['ae']['validation']['val_loss']:.3f}) and shared, frozen, by every network below.",
         f"- Every network: {summary['main_steps']} Adam steps (lr {summary['lr']:g}) x batch {summary['batch']}"
-        " of fresh synthetic samples, the exact Pr(a)-weighted Eq. 3 loss unless noted, the same seed.",
+        " of fresh synthetic samples, the exact Pr(a)-weighted Eq. 3 loss unless noted, the same seed"
+        f" ({summary.get('seed', 0)}).",
         f"- Score: Eq. 3 (lambda_d = 1, lambda_s = 0.05) of the top-1 routed prediction on the same fixed"
         f" validation set ({summary['n_val']} samples, seed {summary['val_seed']}, fixed 5 % measurement noise);"
         " lower is better.",

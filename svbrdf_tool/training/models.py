@@ -36,6 +36,7 @@ from ..patterns import LEVELS
 
 BN_EPS = 1e-5
 BN_MOMENTUM = 0.1
+PATTERN_INIT_CLAMP = 0.01
 
 
 # --------------------------------------------------------------------------- architecture
@@ -282,7 +283,8 @@ class PatternLayer(nn.Module):
             # uniform values in about [0.12, 0.88]: every LED starts lit, gradients are not saturated
             logits = (torch.rand(n_patterns, n_leds, generator=generator) * 4.0 - 2.0)
         else:
-            p = init.double().clamp(1e-4, 1 - 1e-4)
+            # keep initial logits within +-4.6 (p in [0.01, 0.99]) so that Adam can still move them
+            p = init.double().clamp(PATTERN_INIT_CLAMP, 1 - PATTERN_INIT_CLAMP)
             logits = torch.log(p / (1 - p)).float()
         if self.learn:
             self.logits = nn.Parameter(logits)

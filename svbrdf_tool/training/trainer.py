@@ -397,7 +397,7 @@ class Trainer:
         return ae, info
 
     def initial_patterns(self):
-        if self.cfg.patterns == "pca":
+        if self.cfg.patterns == "pca" or self.cfg.pattern_init == "pca":
             from .pca import pca_patterns
 
             gen = torch.Generator(device=self.torch_device).manual_seed(self.cfg.seed * 1000 + 3)

@@ -18,7 +18,8 @@ def test_method_configs():
     base = load_config("eval-mini")
     c = {m: method_config(base, m, 8, 8) for m in (*METHODS, "moe_topk", "moe_position")}
     assert c["moe"].n_experts == 8 and c["moe_half"].n_experts == 4
-    assert c["ldae"].n_experts == c["ldae_2x"].n_experts == c["pca"].n_experts == 1
+    assert c["ldae"].n_experts == c["ldae_2x"].n_experts == c["pca"].n_experts == c["ldae_pcainit"].n_experts == 1
+    assert c["moe_pcainit"].pattern_init == "pca" and c["moe_pcainit"].patterns == "learned"
     assert c["pca"].patterns == "pca" and c["moe"].patterns == "learned"
     ratio = _decoder_params(c["ldae_2x"]) / _decoder_params(c["ldae"])
     assert 1.8 < ratio < 2.2  # "2x capacity"
@@ -41,7 +42,7 @@ def test_evaluation_smoke(tmp_path):
     doc = tmp_path / "docs" / "evaluation.md"
     s = run_evaluation(tmp_path / "ev", doc, pattern_counts=(4,), main_steps=3, ae_steps=3, ablation_patterns=4,
                        n_experts=4, log=lambda m: None)
-    assert [r["status"] for r in s["results"]] == ["ok"] * 7
+    assert [r["status"] for r in s["results"]] == ["ok"] * 9
     assert doc.is_file() and (tmp_path / "docs" / "evaluation_loss.png").is_file()
     assert "| LDAE |" in doc.read_text()
     assert json.loads((tmp_path / "ev" / "results.json").read_text())["results"][0]["method"] == "moe"
