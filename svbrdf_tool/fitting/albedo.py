@@ -7,8 +7,9 @@ channel c is linear in that channel's albedos (DESIGN.md section 3)::
     a_kc = sum_l P_kl (I_lc / I_l) D_l,   b_kc = sum_l P_kl (I_lc / I_l) S_l
 
 with ``D_l, S_l`` the unit-albedo diffuse and specular lumitexels of the shared
-physics (:func:`svbrdf_tool.physics.lumitexel_basis`, which carries the gray LED
-intensity ``I_l``) and ``I_lc`` the LED's intensity in channel c.  Each channel
+physics on all L LEDs (:func:`svbrdf_tool.fitting.forward.full_basis`, equal to
+:func:`svbrdf_tool.physics.lumitexel_basis`; it carries the gray LED intensity
+``I_l``) and ``I_lc`` the LED's intensity in channel c.  Each channel
 is a 2-unknown least-squares problem under bounds ``0 <= rho <= hi``; its exact
 solution is found by enumerating the active sets: the unconstrained minimum if
 it is feasible, else the best of the four edge minima (each the clipped 1-D
@@ -20,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..physics import lumitexel_basis
 from ..physics.lumitexel import Rig
+from .forward import full_basis, orthonormal_frame
 
 
 def box_lsq_2(H, g, lo, hi):
@@ -89,7 +90,7 @@ def rgb_albedo(
     patterns,
     led_intensity_rgb=None,
     upper=(1.0, 10.0),
-    block: int = 16,
+    block: int = 8,
 ):
     """Per-channel ``rho_d`` and ``rho_s`` (each (N, 3)) by bounded least squares against the measurements.
 
@@ -110,7 +111,7 @@ def rgb_albedo(
     """
     N = positions_mm.shape[0]
     P = np.asarray(patterns)
-    dtype = np.asarray(rig.led_positions_mm).dtype
+    dtype = np.float32
     if led_intensity_rgb is None:
         ratio = None
     else:
@@ -126,8 +127,8 @@ def rgb_albedo(
     PT = P.T.astype(dtype)
     for s in range(0, N, block):
         sl = slice(s, min(s + block, N))
-        cast = lambda a: np.asarray(a[sl], dtype)
-        dif, spe = lumitexel_basis(rig, cast(positions_mm), cast(normal), cast(tangent), cast(ax), cast(ay))
+        frame = orthonormal_frame(np.asarray(normal[sl], np.float64), np.asarray(tangent[sl], np.float64))
+        dif, spe = full_basis(rig, np.asarray(positions_mm[sl], np.float64), frame, np.asarray(ax[sl]), np.asarray(ay[sl]))
         if ratio is None:
             a = np.repeat((dif @ PT)[:, None, :], 3, axis=1).astype(np.float64)  # (B, 3, K)
             b = np.repeat((spe @ PT)[:, None, :], 3, axis=1).astype(np.float64)

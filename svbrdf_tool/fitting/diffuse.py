@@ -132,26 +132,39 @@ class GroupBasisTable:
     n_groups: int
 
     @classmethod
-    def build(cls, rig: Rig, layout: GroupLayout, lo_xy, hi_xy, z_mm: float, spacing_mm: float = 10.0):
-        """Nodes covering ``[lo_xy, hi_xy]`` (mm) with one extra node beyond each side."""
-        lo = np.asarray(lo_xy, float) - spacing_mm
-        n = np.floor((np.asarray(hi_xy, float) - lo) / spacing_mm).astype(int) + 3
-        xs = lo[0] + spacing_mm * np.arange(n[0])
-        ys = lo[1] + spacing_mm * np.arange(n[1])
-        X, Y = np.meshgrid(xs, ys)
-        pts = np.stack([X.ravel(), Y.ravel(), np.full(X.size, float(z_mm))], -1)
+    def build(cls, rig: Rig, layout: GroupLayout, lo_xy, hi_xy, z_mm: float, spacing_mm: float = 10.0, previous=None):
+        """Nodes on the lattice ``(i, j) * spacing_mm`` covering ``[lo_xy, hi_xy]`` (mm) for bicubic interpolation.
+
+        ``previous``: a table of the same rig, plane and spacing whose nodes are reused.
+        """
+        h = float(spacing_mm)
+        lo_i = np.floor(np.asarray(lo_xy, float) / h).astype(int) - 1
+        hi_i = np.floor(np.asarray(hi_xy, float) / h).astype(int) + 2
+        n = hi_i - lo_i + 1
         G = layout.size.size
-        vals = np.zeros((pts.shape[0], G, 4))
+        values = np.zeros((n[1], n[0], G * 4), np.float32)
+        todo = np.ones((n[1], n[0]), bool)
+        if previous is not None and previous.spacing == h and previous.z_mm == float(z_mm):
+            p0 = np.rint(np.array([previous.x0, previous.y0]) / h).astype(int)
+            pn = np.array(previous.values.shape[1::-1])
+            a = np.maximum(lo_i, p0)
+            b = np.minimum(lo_i + n, p0 + pn)
+            if np.all(b > a):
+                values[a[1] - lo_i[1] : b[1] - lo_i[1], a[0] - lo_i[0] : b[0] - lo_i[0]] = previous.values[
+                    a[1] - p0[1] : b[1] - p0[1], a[0] - p0[0] : b[0] - p0[0]
+                ]
+                todo[a[1] - lo_i[1] : b[1] - lo_i[1], a[0] - lo_i[0] : b[0] - lo_i[0]] = False
+        jj, ii = np.nonzero(todo)
+        pts = np.stack([(lo_i[0] + ii) * h, (lo_i[1] + jj) * h, np.full(ii.size, float(z_mm))], -1)
         real = ~layout.pad[None]
         for s in range(0, pts.shape[0], 8):
             wi, g = light_geometry(rig, pts[s : s + 8])
             A, _, _ = _group_sums(wi, g, layout)
             a_dir = A / np.maximum(np.linalg.norm(A, axis=-1, keepdims=True), 1e-300)
             cos_in = np.min(np.where(real, np.matmul(wi[:, layout.order], a_dir[..., None])[..., 0], 1.0), axis=2)
-            vals[s : s + 8, :, :3] = A
-            vals[s : s + 8, :, 3] = np.arccos(np.clip(cos_in, -1.0, 1.0))
-        values = vals.reshape(n[1], n[0], G * 4).astype(np.float32)
-        return cls(float(lo[0]), float(lo[1]), float(spacing_mm), float(z_mm), values, G)
+            node = np.concatenate([A, np.arccos(np.clip(cos_in, -1.0, 1.0))[..., None]], -1)
+            values[jj[s : s + 8], ii[s : s + 8]] = node.reshape(node.shape[0], G * 4)
+        return cls(float(lo_i[0] * h), float(lo_i[1] * h), h, float(z_mm), values, G)
 
     def covers(self, positions_mm) -> bool:
         """True when every position is on the plane and inside the interpolation range."""
@@ -250,6 +263,7 @@ def fit_diffuse(A, u, cone, y, wo, first_tilt_deg: float = 40.0, floor: float = 
     cost = np.sum(w * res * res, axis=1)
     s2 = cost / np.maximum(used - 3, 1)
     P = np.eye(3)[None] - n[:, :, None] * n[:, None, :]
-    cov = s2[:, None, None] * np.matmul(np.matmul(P, np.linalg.inv(H)), P) / np.maximum(rho, 1e-300)[:, None, None] ** 2
     ok = good & (ymax > 0) & (np.sum(n * wo, axis=1) > 0)
+    inv_rho2 = np.where(ok, 1.0 / np.where(ok, rho, 1.0) ** 2, 0.0)
+    cov = (s2 * inv_rho2)[:, None, None] * np.matmul(np.matmul(P, np.linalg.inv(H)), P)
     return DiffuseFit(n, rho, cov, cost, used, ok)

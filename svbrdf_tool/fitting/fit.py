@@ -31,8 +31,11 @@ process pool (spawned processes, one BLAS/OpenMP thread each).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
+import weakref
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -70,8 +73,8 @@ class FitConfig:
     """Subsampled lobe LEDs (above ``tau * max``) in the coarse stage."""
     k_spread_fine: int = 256
     """Subsampled lobe LEDs in the fine stage (a superset of the coarse ones)."""
-    tau: float = 0.01
-    """Lobe threshold relative to the texel's brightest specular value."""
+    tau: float = 1e-3
+    """Lobe threshold relative to the texel's brightest specular value (the spread's candidates)."""
     eps_rel: float = 1e-3
     """Floor of the log residuals, relative to the texel's brightest selected value."""
     coarse_iterations: int = 8
@@ -167,9 +170,54 @@ def _empty_result(N: int) -> dict:
 
 
 # ----------------------------------------------------------------------------- context
+_CACHE_LOCK = threading.Lock()
+_RIG_KEYS: dict = {}  # id(rig) -> (weakref, content key)
+_RIG_TABLES: "OrderedDict[str, dict]" = OrderedDict()  # content key -> tables, last used last
+_CACHE_RIGS = 4
+
+
+def _rig_key(rig: Rig) -> str:
+    """A content hash of the rig's geometry (cached per rig object)."""
+    entry = _RIG_KEYS.get(id(rig))
+    if entry is not None and entry[0]() is rig:
+        return entry[1]
+    h = hashlib.sha1()
+    for name in ("led_positions_mm", "led_normals", "led_intensity", "camera_centre_mm", "angular_cos", "angular_value"):
+        a = getattr(rig, name)
+        h.update(name.encode())
+        if a is not None:
+            h.update(np.ascontiguousarray(a, np.float64).tobytes())
+    gm = np.asarray(rig.group_matrix)
+    h.update(np.ascontiguousarray(np.argmax(gm, axis=1)).tobytes())
+    key = h.hexdigest()
+    try:
+        ref = weakref.ref(rig)
+    except TypeError:  # pragma: no cover - dataclasses support weak references
+        return key
+    _RIG_KEYS[id(rig)] = (ref, key)
+    return key
+
+
+def _rig_tables(rig: Rig) -> dict:
+    """The per-rig cache entry (LED tables, group layout, interpolation tables); most recent rigs kept."""
+    key = _rig_key(rig)
+    entry = _RIG_TABLES.get(key)
+    if entry is None:
+        entry = {"leds": {}, "layout": GroupLayout.build(rig), "tables": {}}
+        _RIG_TABLES[key] = entry
+        while len(_RIG_TABLES) > _CACHE_RIGS:
+            _RIG_TABLES.popitem(last=False)
+    _RIG_TABLES.move_to_end(key)
+    return entry
+
+
 @dataclass
 class FitContext:
-    """Per-rig tables shared by all chunks (built once, sent once to each worker)."""
+    """Per-rig tables shared by all chunks (built once, sent once to each worker).
+
+    Built by :meth:`build`, which caches the tables per rig (by content) so that a
+    pipeline calling :func:`fit_lumitexels` chunk by chunk builds them once.
+    """
 
     rig: Rig
     config: FitConfig
@@ -181,15 +229,34 @@ class FitContext:
 
     @classmethod
     def build(cls, rig: Rig, config: FitConfig, positions_mm, patterns=None, led_intensity_rgb=None) -> "FitContext":
-        leds = LedTables.build(rig, max(config.k_core_fine, config.k_core_coarse))
-        layout = GroupLayout.build(rig)
-        table = None
+        k = max(config.k_core_fine, config.k_core_coarse)
         p = np.asarray(positions_mm, np.float64)
-        if p.shape[0] > 0 and np.ptp(p[:, 2]) < 1e-6:
-            lo, hi = p[:, :2].min(0), p[:, :2].max(0)
-            n_nodes = np.prod(np.floor((hi - lo) / config.table_spacing_mm) + 3)
-            if n_nodes < p.shape[0]:  # the table pays off when there are more texels than nodes
-                table = GroupBasisTable.build(rig, layout, lo, hi, float(p[0, 2]), config.table_spacing_mm)
+        with _CACHE_LOCK:
+            entry = _rig_tables(rig)
+            leds = entry["leds"].get(k)
+            if leds is None:
+                leds = entry["leds"][k] = LedTables.build(rig, k)
+            layout = entry["layout"]
+            table = None
+            if p.shape[0] > 0 and np.ptp(p[:, 2]) < 1e-6:
+                tkey = (float(p[0, 2]), float(config.table_spacing_mm))
+                cached = entry["tables"].get(tkey)
+                if cached is not None and cached.covers(p):
+                    table = cached
+                else:
+                    lo, hi = p[:, :2].min(0), p[:, :2].max(0)
+                    if cached is not None:  # grow the cached table, reusing its nodes
+                        lo = np.minimum(lo, [cached.x0 + cached.spacing, cached.y0 + cached.spacing])
+                        ny, nx = cached.values.shape[:2]
+                        hi = np.maximum(hi, [cached.x0 + (nx - 3) * cached.spacing, cached.y0 + (ny - 3) * cached.spacing])
+                    n_new = np.prod(np.floor(hi / config.table_spacing_mm) - np.floor(lo / config.table_spacing_mm) + 4)
+                    if cached is not None:
+                        n_new -= cached.values.shape[0] * cached.values.shape[1]
+                    if n_new < p.shape[0]:  # new nodes pay off when there are more texels than nodes
+                        table = GroupBasisTable.build(
+                            rig, layout, lo, hi, tkey[0], tkey[1], previous=cached
+                        )
+                        entry["tables"][tkey] = table
         return cls(rig, config, leds, layout, table, patterns, led_intensity_rgb)
 
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..physics import ggx_specular_cos, half_vector
+from ..physics import ggx_specular_cos, half_vector, view_direction
 from ..physics.lumitexel import MM_PER_M, Rig
 
 DTYPE = np.float32  # per-LED arrays of the fit
@@ -60,6 +60,57 @@ def gathered_light_geometry(rig: Rig, positions_mm: np.ndarray, led_index: np.nd
     if rig.angular_cos is not None:
         g = g * np.interp(cos_led, np.asarray(rig.angular_cos, np.float64), np.asarray(rig.angular_value, np.float64))
     return soa(d.astype(DTYPE)), g.astype(DTYPE)
+
+
+def all_led_geometry(rig: Rig, positions_mm: np.ndarray):
+    """:func:`gathered_light_geometry` for every LED: ``wi`` (N, L, 3) component-major and ``g`` (N, L), float32.
+
+    The formula of :func:`svbrdf_tool.physics.light_geometry` without the gather
+    (broadcasting the LED arrays), in float32 throughout.
+    """
+    X = np.asarray(rig.led_positions_mm, DTYPE).T  # (3, L)
+    Nl = np.asarray(rig.led_normals, DTYPE).T
+    p = np.asarray(positions_mm, DTYPE).T  # (3, N)
+    d = X[:, None, :] - p[:, :, None]  # (3, N, L)
+    r2 = d[0] * d[0]
+    r2 += d[1] * d[1]
+    r2 += d[2] * d[2]
+    np.maximum(r2, DTYPE(1e-12), out=r2)
+    inv_r = 1 / np.sqrt(r2)
+    d *= inv_r
+    cos_led = Nl[0] * d[0]
+    cos_led += Nl[1] * d[1]
+    cos_led += Nl[2] * d[2]
+    np.negative(cos_led, out=cos_led)
+    np.maximum(cos_led, 0, out=cos_led)
+    g = cos_led * (inv_r * inv_r) * DTYPE(MM_PER_M * MM_PER_M)
+    g *= np.asarray(rig.led_intensity, DTYPE)[None, :]
+    if rig.angular_cos is not None:
+        g *= np.interp(cos_led, np.asarray(rig.angular_cos, np.float64), np.asarray(rig.angular_value, np.float64)).astype(DTYPE)
+    return soa(d), g
+
+
+def full_basis(rig: Rig, positions_mm, frame, ax, ay):
+    """Unit-albedo lumitexels on all L LEDs: ``(diffuse, specular)``, each (N, L) float32.
+
+    The quantities of :func:`svbrdf_tool.physics.lumitexel_basis` (equal to it
+    within float32 rounding, ``tests/fitting/test_forward.py``), computed from
+    the same pieces (:func:`all_led_geometry`, the shared
+    :func:`~svbrdf_tool.physics.ggx_specular_cos`, and ``g (n.wi)+ / pi`` for the
+    diffuse term) in the component-major layout, which is several times faster.
+
+    Parameters
+    ----------
+    rig : device geometry; positions_mm : (N, 3) mm
+    frame : (N, 3, 3) shading frames (columns t, b, n); ax, ay : (N,)
+    """
+    wi, g = all_led_geometry(rig, positions_mm)
+    wi_l = to_local(frame, wi)
+    wo_l = to_local(frame, view_direction(rig, np.asarray(positions_mm, np.float64)).astype(np.float64))
+    visible = (wo_l[:, 2] > 0)[:, None]
+    diffuse = np.where(visible, g * np.maximum(wi_l[..., 2], 0) * DTYPE(1 / np.pi), DTYPE(0))
+    specular = specular_local(wi_l, wo_l, g, ax, ay)
+    return diffuse, specular
 
 
 def to_local(frame: np.ndarray, v_world: np.ndarray) -> np.ndarray:

@@ -61,7 +61,10 @@ class Selection:
 
 
 def _slots(N, r, c, k, fill):
-    """Scatter the (row-sorted) picks ``(r, c)`` into (N, k) slots; unfilled slots get ``fill``, invalid."""
+    """Scatter the (row-sorted) picks ``(r, c)`` into (N, k) slots; unfilled slots get ``fill``, invalid.
+
+    Returns the slots, their validity and which picks were kept (at most k per row).
+    """
     counts = np.bincount(r, minlength=N)
     start = np.cumsum(counts) - counts
     slot = np.arange(r.size) - start[r]
@@ -70,7 +73,7 @@ def _slots(N, r, c, k, fill):
     valid = np.zeros((N, k), bool)
     idx[r[keep], slot[keep]] = c[keep]
     valid[r[keep], slot[keep]] = True
-    return idx, valid
+    return idx, valid, keep
 
 
 def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[int, ...], tau: float):
@@ -102,18 +105,18 @@ def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[i
     n_cand = np.maximum(np.add.reduce(cand.view(np.uint8), axis=1, dtype=np.int64), 1)
     prio = tables.priority.astype(np.float32)
     p = [np.minimum(int(k) / n_cand, 1.0).astype(np.float32) for k in k_spread]
-    # the largest subset in one pass over (N, L); the smaller ones are its picks with lower priority
+    # the largest subset in one pass over (N, L); the smaller ones are its kept picks with lower priority
     pick = np.less(prio[None, :], p[-1][:, None])
     np.logical_and(pick, cand, out=pick)
     r, c = np.divmod(np.flatnonzero(pick), L)  # row-major, as np.nonzero but much faster
-    out = []
-    for ks, pk in zip(k_spread, p):
-        keep = prio[c] < pk[r]
-        spread, sval = _slots(N, r[keep], c[keep], int(ks), peak)
-        out.append(
-            Selection(
-                index=np.concatenate([core, spread], axis=1),
-                valid=np.concatenate([np.ones((N, k_core), bool), sval], axis=1),
-            )
+    out = [None] * len(k_spread)
+    for i in range(len(k_spread) - 1, -1, -1):  # largest first: each smaller subset is taken from the kept picks
+        keep = prio[c] < p[i][r]
+        r, c = r[keep], c[keep]
+        spread, sval, kept = _slots(N, r, c, int(k_spread[i]), peak)
+        r, c = r[kept], c[kept]
+        out[i] = Selection(
+            index=np.concatenate([core, spread], axis=1),
+            valid=np.concatenate([np.ones((N, k_core), bool), sval], axis=1),
         )
     return out

@@ -1,0 +1,48 @@
+"""LED selection: the core around the peak, nested spread subsets of the lobe, deterministic."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from svbrdf_tool.fitting.select import LedTables, select_leds
+
+from .synth import random_texels, render
+
+
+def test_subsets_are_nested_cover_the_lobe_and_are_deterministic(rig32, rig64):
+    p = random_texels(40, seed=21)
+    _, spec = render(rig64, p)
+    tables = LedTables.build(rig32, 48)
+    tau = 1e-3
+    coarse, fine = select_leds(spec, tables, 48, (64, 256), tau)
+    again = select_leds(spec, tables, 48, (64, 256), tau)
+    np.testing.assert_array_equal(fine.index, again[1].index)
+    rows = np.arange(40)
+    peak = np.argmax(spec, axis=1)
+    # the core starts at the brightest LED and is its nearest neighbours
+    assert np.all(coarse.index[:, 0] == peak)
+    np.testing.assert_array_equal(coarse.index[:, :48], tables.neighbours[peak])
+    assert coarse.valid[:, :48].all()
+    for i in rows:
+        c = set(coarse.index[i, 48:][coarse.valid[i, 48:]])
+        f = set(fine.index[i, 48:][fine.valid[i, 48:]])
+        assert c <= f  # nested
+        assert not (f & set(coarse.index[i, :48]))  # the spread excludes the core
+        cand = np.flatnonzero(spec[i] > tau * spec[i].max())
+        assert f <= set(cand)  # spread LEDs carry the lobe
+        n_cand = len(set(cand) - set(coarse.index[i, :48]))
+        if n_cand <= 256:
+            assert len(f) == n_cand  # a small lobe is taken whole
+        else:
+            assert 150 <= len(f) <= 256  # a large one is subsampled to about k_spread
+
+
+def test_neighbour_table_is_sorted_by_distance(rig32):
+    tables = LedTables.build(rig32, 9)
+    pos = np.asarray(rig32.led_positions_mm, float)
+    d = np.linalg.norm(pos[tables.neighbours] - pos[:, None], axis=-1)
+    assert np.all(tables.neighbours[:, 0] == np.arange(pos.shape[0]))
+    assert np.all(np.diff(d, axis=1) >= -1e-9)
+    # on the 10 mm grid of a panel, the 8 nearest others are at 10 and 14.1 mm
+    interior = d[:, 8] < 15
+    assert interior.mean() > 0.9
