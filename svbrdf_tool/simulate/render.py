@@ -41,8 +41,10 @@ from ..physics import Rig, lumitexel_basis
 from ..progress import Progress
 from ..svbrdf import SVBRDF
 
-#: Pixels (or texels) per chunk: 256 x 12,288 LEDs x 3 float32 is ~38 MB per intermediate array.
+#: Pixels (or texels) per chunk, the unit of work of a process (physics runs in cache-sized blocks inside).
 DEFAULT_CHUNK = 256
+#: (point, LED) pairs per physics call inside a chunk: ~1.5 MB per (n, L, 3) float32 temporary.
+BLOCK_PAIRS = 1 << 17
 #: Relative tolerance on the SVBRDF's sample size against the device's.
 SAMPLE_SIZE_RTOL = 1e-4
 
@@ -237,15 +239,25 @@ def subset_rig(rig: Rig, leds: np.ndarray) -> Rig:
 
 
 def shade(rig: Rig, weights: np.ndarray, pts: SurfacePoints) -> np.ndarray:
-    """RGB measurements (N, K, 3) float32 of surface points under the weighted patterns (device units)."""
+    """RGB measurements (N, K, 3) float32 of surface points under the weighted patterns (device units).
+
+    The physics runs on blocks of about :data:`BLOCK_PAIRS` (point, LED) pairs,
+    so its (n, L, 3) float32 temporaries stay in the CPU cache (measured here ~2x
+    faster than 256 points x 12,288 LEDs at once).
+    """
     n = len(pts)
-    if n == 0:
-        return np.zeros((0, weights.shape[1] // 3, 3), np.float32)
-    diffuse, specular = lumitexel_basis(rig, pts.positions_mm, pts.normal, pts.tangent, pts.ax, pts.ay)
     k = weights.shape[1] // 3
+    diffuse = np.empty((n, rig.n_leds), np.float32)
+    specular = np.empty((n, rig.n_leds), np.float32)
+    step = max(1, BLOCK_PAIRS // max(rig.n_leds, 1))
+    for s0 in range(0, n, step):
+        b = pts.take(slice(s0, s0 + step))
+        diffuse[s0 : s0 + step], specular[s0 : s0 + step] = lumitexel_basis(
+            rig, b.positions_mm, b.normal, b.tangent, b.ax, b.ay)
+    # one matrix product per chunk (many small BLAS calls are slow when its threads contend)
     d = (diffuse @ weights).reshape(n, k, 3)
-    s = (specular @ weights).reshape(n, k, 3)
-    return (pts.rho_d[:, None, :] * d + pts.rho_s[:, None, :] * s).astype(np.float32)
+    sp = (specular @ weights).reshape(n, k, 3)
+    return (pts.rho_d[:, None, :] * d + pts.rho_s[:, None, :] * sp).astype(np.float32)
 
 
 # --------------------------------------------------------------- execution
