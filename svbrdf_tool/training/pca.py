@@ -27,9 +27,14 @@ def pca_patterns(sampler, n_patterns: int, gen: torch.Generator, n_samples: int 
         rows.append(sampler.batch(min(256, n_samples - s), gen).full.double().cpu())
     X = torch.cat(rows)
     X = X - X.mean(0, keepdim=True)
-    # right singular vectors = principal directions over LEDs
-    _, _, Vh = torch.linalg.svd(X, full_matrices=False)
-    comps = Vh[: n_patterns // 2].numpy()
+    # right singular vectors = principal directions over LEDs.  A full SVD of 4096 x 12,288
+    # takes many minutes on a small CPU; the randomised one (Halko et al.) with power
+    # iterations gives the leading components to high accuracy in seconds.
+    q = min(n_patterns // 2 + 10, min(X.shape))
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        _, _, V = torch.svd_lowrank(X, q=q, niter=6)
+    comps = V[:, : n_patterns // 2].T.numpy()
     out = []
     for v in comps:
         if v.sum() < 0:  # a sign convention: the positive half carries the larger mass
