@@ -79,16 +79,19 @@ def _colormap(x01: np.ndarray) -> np.ndarray:
     return out ** 2.2
 
 
-def lumitexel_grid(panel_rc: np.ndarray, lumitexels: np.ndarray, counts: np.ndarray, scale: int = 2, columns: int = 8) -> np.ndarray:
+def lumitexel_grid(panel_rc: np.ndarray, lumitexels: np.ndarray, counts: np.ndarray, scale: int | None = None, columns: int = 8) -> np.ndarray:
     """Per-expert mean specular lumitexels, log-scaled, tiled on the unfolded layout: (H, W, 3).
 
-    Experts that received no texel are drawn as a flat dark tile.
+    Experts that received no texel are drawn as a flat dark tile.  ``scale``
+    (pixels per LED) defaults to tiles of about 128 pixels.
     """
     n = lumitexels.shape[0]
     tiles = []
     logv = np.log1p(np.maximum(lumitexels, 0))
     for e in range(n):
         u = unfold_leds(panel_rc, logv[e])
+        if scale is None:
+            scale = max(1, 128 // u.shape[0])
         top = np.nanmax(u) if counts[e] > 0 else 0
         t = _colormap(u / top) if top > 0 else np.where(np.isnan(u)[..., None], 0.15 ** 2.2, 0.02)
         t = np.repeat(np.repeat(t, scale, 0), scale, 1)
