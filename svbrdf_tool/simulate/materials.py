@@ -140,10 +140,12 @@ def _brushed(s: Surface) -> dict:
         depth = np.zeros(np.shape(x), np.float32)
         for (cx, cy), a, ln in zip(scr_c, scr_a, scr_l):
             ux, uy = np.cos(a), np.sin(a)
-            px, py = x - cx, y - cy
+            hx, hy = abs(ux) * ln / 2 + 1.0, abs(uy) * ln / 2 + 1.0  # bounding box (+1 mm: exp(-31) beyond)
+            near = np.nonzero((np.abs(x - cx) < hx) & (np.abs(y - cy) < hy))
+            px, py = x[near] - cx, y[near] - cy
             along = np.clip(px * ux + py * uy, -ln / 2, ln / 2)
             d = np.hypot(px - along * ux, py - along * uy)
-            depth = np.maximum(depth, np.exp(-(d / 0.18) ** 2))
+            depth[near] = np.maximum(depth[near], np.exp(-(d / 0.18) ** 2))
         return depth
 
     def height(x, y):

@@ -59,6 +59,35 @@ def hash_uniform(key: int, i, j, out_dim: int = 0):
     return ((z >> np.uint64(40)).astype(np.float32)) * np.float32(1.0 / (1 << 24))
 
 
+class _Nodes:
+    """Hashed uniform values at the integer nodes spanned by index arrays ``i``, ``j`` (plus ``extra``).
+
+    When the nodes' bounding box is small against the number of points (cells larger
+    than texels) the box is hashed once and looked up; otherwise each node is hashed
+    directly.  Both give the very same values.
+    """
+
+    def __init__(self, key: int, i, j, dim: int = 0, extra: int = 1):
+        self.key, self.dim = key, dim
+        self.table = None
+        if np.size(i):
+            self.i0, self.j0 = int(i.min()), int(j.min())
+            ni, nj = int(i.max()) - self.i0 + 1 + extra, int(j.max()) - self.j0 + 1 + extra
+            if ni * nj * 4 <= np.size(i):
+                ii, jj = np.meshgrid(np.arange(self.i0, self.i0 + ni), np.arange(self.j0, self.j0 + nj))
+                self.table = hash_uniform(key, ii, jj, dim)
+                self._flat = self.table.ravel()
+        self._base = None
+
+    def __call__(self, i, j, di: int = 0, dj: int = 0):
+        """Values at nodes ``(i + di, j + dj)``."""
+        if self.table is None:
+            return hash_uniform(self.key, i + di, j + dj, self.dim)
+        if self._base is None or self._base[0] is not i or self._base[1] is not j:
+            self._base = (i, j, (j - self.j0) * self.table.shape[1] + (i - self.i0))
+        return np.take(self._flat, self._base[2] + (dj * self.table.shape[1] + di))
+
+
 def fade(f):
     """Quintic smoothstep ``6f^5 - 15f^4 + 10f^3`` (C2 at the lattice nodes)."""
     return f * f * f * (f * (f * 6.0 - 15.0) + 10.0)
@@ -93,11 +122,12 @@ class ValueNoise:
         iu, iv = np.floor(gu), np.floor(gv)
         fu, fv = fade(gu - iu).astype(np.float32), fade(gv - iv).astype(np.float32)
         iu, iv = iu.astype(np.int64), iv.astype(np.int64)
-        h = lambda a, b: hash_uniform(self.key, a, b) * np.float32(2.0) - np.float32(1.0)
-        a = h(iu, iv)
-        a = a + fu * (h(iu + 1, iv) - a)
-        b = h(iu, iv + 1)
-        b = b + fu * (h(iu + 1, iv + 1) - b)
+        nodes = _Nodes(self.key, iu, iv)
+        h = lambda du, dv: nodes(iu, iv, du, dv) * np.float32(2.0) - np.float32(1.0)
+        a = h(0, 0)
+        a = a + fu * (h(1, 0) - a)
+        b = h(0, 1)
+        b = b + fu * (h(1, 1) - b)
         return a + fv * (b - a)
 
 
@@ -134,10 +164,11 @@ class Worley:
         ix, iy = ix.astype(np.int64), iy.astype(np.int64)
         f1 = np.full(np.shape(gx), np.inf, np.float32)
         f2 = np.full(np.shape(gx), np.inf, np.float32)
+        nx, ny = _Nodes(self.key, ix - 1, iy - 1, 0, extra=2), _Nodes(self.key, ix - 1, iy - 1, 1, extra=2)
         for dy in (-1, 0, 1):
             for dx in (-1, 0, 1):
-                jx = hash_uniform(self.key, ix + dx, iy + dy, 0)
-                jy = hash_uniform(self.key, ix + dx, iy + dy, 1)
+                jx = nx(ix, iy, dx, dy)
+                jy = ny(ix, iy, dx, dy)
                 d = np.hypot(dx + jx - fx, dy + jy - fy)
                 f2 = np.where(d < f1, f1, np.minimum(f2, d))
                 f1 = np.minimum(f1, d)
