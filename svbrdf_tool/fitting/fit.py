@@ -48,7 +48,7 @@ from .diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis
 from .forward import gathered_light_geometry, orthonormal_frame, specular_local, to_local
 from .init import ALPHA_START, closed_form_lobe
 from .lm import LobeData, LobeState, levenberg_marquardt
-from .select import LedTables, select_leds
+from .select import LedTables, Selection, lit_leds, select_leds
 
 # status bits (FitResult.status)
 NO_DIFFUSE = 1  #: no usable diffuse signal: rho_d = 0, normal from the specular lobe
@@ -81,6 +81,12 @@ class FitConfig:
     """LM iterations on the coarse subset."""
     fine_iterations: int = 3
     """LM iterations on the fine subset."""
+    polish_iterations: int = 0
+    """LM iterations of an optional last stage on every LED with ``v > polish_tau`` (0: none)."""
+    polish_tau: float = 1e-4
+    """Threshold of the polishing stage, relative to the texel's brightest specular value."""
+    polish_cap: int = 12288
+    """At most this many LEDs per texel in the polishing stage (a uniform subsample beyond)."""
     init_passes: int = 2
     """Closed-form solves (each re-evaluates the masking term at the previous result)."""
     init_max_deviation_deg: float = 10.0
@@ -351,15 +357,32 @@ def _fit_specular(ctx: FitContext, positions, wo, y_full, n_trial, diffuse_ok, d
     sigma1 = np.clip(np.sqrt(rep1.cost / (n_valid1 - 6)), 1e-4, 1.0)
     d2, _ = _stage_data(rig, positions, wo, y_full, fine, cfg.eps_rel)
     d2 = with_prior(d2, sigma1)
-    state, rep2 = levenberg_marquardt(d2, state, cfg.fine_iterations)
-    n_valid2 = np.maximum(fine.valid.sum(1), 1)
-    # data part of the final cost (without the prior rows)
-    wi_l, wo_l = to_local(state.frame, d2.wi), to_local(state.frame, wo)
-    m = np.exp(state.ls)[:, None] * specular_local(wi_l, wo_l, d2.g, np.exp(state.la), np.exp(state.lb))
-    r = d2.w * (np.log(m + d2.eps[:, None]) - d2.log_y)
-    rms = np.sqrt(np.sum(r * r, 1) / n_valid2)
-    status = np.where(ok, 0, INIT_FALLBACK) | np.where(rep2.converged, 0, NOT_CONVERGED)
-    return state, rep2.cost, rms, rep1.iterations + rep2.iterations, status.astype(np.uint8)
+    state, rep = levenberg_marquardt(d2, state, cfg.fine_iterations)
+    cost, iters, converged = rep.cost, rep1.iterations + rep.iterations, rep.converged
+    data_cost, n_used = rep.data_cost, fine.valid.sum(1)
+    if cfg.polish_iterations > 0:
+        n_valid2 = np.maximum(fine.valid.sum(1), 7)
+        sigma2 = np.clip(np.sqrt(rep.cost / (n_valid2 - 6)), 1e-4, 1.0)
+        for bucket, sel_all in lit_leds(y_full, ctx.leds, cfg.polish_tau, cfg.polish_cap):
+            step = max(1, (1 << 20) // sel_all.index.shape[1])  # bounded memory: ~1M LED slots at a time
+            for s in range(0, bucket.size, step):
+                texels = bucket[s : s + step]
+                sel = Selection(sel_all.index[s : s + step], sel_all.valid[s : s + step])
+                d3, _ = _stage_data(rig, positions[texels], wo[texels], y_full[texels], sel, cfg.eps_rel)
+                if use_prior.any():
+                    E, W = _prior(n_trial[texels], diffuse_cov[texels], sigma2[texels], floor_rad)
+                    d3.prior_basis = E
+                    d3.prior_whiten = np.where(use_prior[texels, None, None], W, 0.0)
+                st3, rep3 = levenberg_marquardt(d3, state.take(texels), cfg.polish_iterations)
+                state.put(texels, st3)
+                cost[texels], data_cost[texels] = rep3.cost, rep3.data_cost
+                n_used[texels] = sel.valid.sum(1)
+                converged[texels] |= rep3.converged
+                iters[texels] += rep3.iterations
+    # RMS of the data residuals of the last stage (without the prior rows)
+    rms = np.sqrt(data_cost / np.maximum(n_used, 1))
+    status = np.where(ok, 0, INIT_FALLBACK) | np.where(converged, 0, NOT_CONVERGED)
+    return state, cost, rms, iters, status.astype(np.uint8)
 
 
 def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb=None) -> dict:

@@ -48,18 +48,29 @@ def gathered_light_geometry(rig: Rig, positions_mm: np.ndarray, led_index: np.nd
     positions_mm : (N, 3) surface points, mm
     led_index : (N, K) int LED indices
     """
-    pos_t = np.asarray(rig.led_positions_mm, np.float64).T  # (3, L)
-    nrm_t = np.asarray(rig.led_normals, np.float64).T
-    p = np.asarray(positions_mm, np.float64)
-    d = np.stack([pos_t[i][led_index] - p[:, i : i + 1] for i in range(3)])  # (3, N, K)
-    r2_mm = np.maximum(d[0] * d[0] + d[1] * d[1] + d[2] * d[2], 1e-12)
-    inv_r = 1.0 / np.sqrt(r2_mm)
+    pos_t = np.asarray(rig.led_positions_mm, DTYPE).T  # (3, L)
+    nrm_t = np.asarray(rig.led_normals, DTYPE).T
+    p = np.asarray(positions_mm, DTYPE)
+    d = np.empty((3,) + led_index.shape, DTYPE)
+    for i in range(3):
+        np.take(pos_t[i], led_index, out=d[i])
+        d[i] -= p[:, i : i + 1]
+    r2 = d[0] * d[0]
+    r2 += d[1] * d[1]
+    r2 += d[2] * d[2]
+    np.maximum(r2, DTYPE(1e-12), out=r2)
+    inv_r = 1 / np.sqrt(r2)
     d *= inv_r
-    cos_led = np.maximum(-(d[0] * nrm_t[0][led_index] + d[1] * nrm_t[1][led_index] + d[2] * nrm_t[2][led_index]), 0.0)
-    g = np.asarray(rig.led_intensity, np.float64)[led_index] * cos_led / (r2_mm / (MM_PER_M * MM_PER_M))
+    cos_led = np.take(nrm_t[0], led_index) * d[0]
+    cos_led += np.take(nrm_t[1], led_index) * d[1]
+    cos_led += np.take(nrm_t[2], led_index) * d[2]
+    np.negative(cos_led, out=cos_led)
+    np.maximum(cos_led, 0, out=cos_led)
+    g = cos_led * (inv_r * inv_r) * DTYPE(MM_PER_M * MM_PER_M)
+    g *= np.take(np.asarray(rig.led_intensity, DTYPE), led_index)
     if rig.angular_cos is not None:
-        g = g * np.interp(cos_led, np.asarray(rig.angular_cos, np.float64), np.asarray(rig.angular_value, np.float64))
-    return soa(d.astype(DTYPE)), g.astype(DTYPE)
+        g *= np.interp(cos_led, np.asarray(rig.angular_cos, np.float64), np.asarray(rig.angular_value, np.float64)).astype(DTYPE)
+    return soa(d), g
 
 
 def all_led_geometry(rig: Rig, positions_mm: np.ndarray):

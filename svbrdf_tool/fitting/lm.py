@@ -155,9 +155,11 @@ def _reorthonormalise(frame):
 
 @dataclass
 class LMReport:
-    """Per texel: final ``cost`` (sum of squared residuals), ``iterations`` run, ``converged``."""
+    """Per texel: final ``cost`` (sum of squared residuals), ``data_cost`` (the same without the
+    prior's), ``iterations`` run, ``converged``."""
 
     cost: np.ndarray
+    data_cost: np.ndarray
     iterations: np.ndarray
     converged: np.ndarray
 
@@ -174,7 +176,9 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
     J = _jacobian(data, state, pieces)
     r_act = r
     eye = np.eye(N_PARAMS)[None]
-    for _ in range(max_iter):
+    K = data.g.shape[1]
+    data_cost = np.sum(np.square(r[:, :K], dtype=np.float64), axis=1)
+    for it in range(max_iter):
         if active.size == 0:
             break
         d = data.take(active) if active.size < N else data
@@ -195,6 +199,7 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
         gain = c_old[ok] - c_new[ok]
         state.put(acc, trial.take(ok))
         cost[acc] = c_new[ok]
+        data_cost[acc] = np.sum(np.square(r_new[ok, :K], dtype=np.float64), axis=1)
         lam[acc] = np.maximum(lam[acc] / 3.0, 1e-9)
         lam[active[~ok]] *= 10.0
         done = np.zeros(active.size, bool)
@@ -202,7 +207,7 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
         done |= lam[active] > 1e8
         converged[active[done]] = True
         keep = ~done
-        if not keep.any():
+        if not keep.any() or it == max_iter - 1:  # no Jacobian after the last step
             active = active[:0]
             break
         # Jacobian at the accepted points; the old one where the step was rejected
@@ -215,7 +220,7 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
             r_act[sel] = r_new[where]
         active = active[keep]
     state.frame = _reorthonormalise(state.frame)
-    return state, cost, iters, converged
+    return state, cost, data_cost, iters, converged
 
 
 def levenberg_marquardt(
@@ -224,7 +229,7 @@ def levenberg_marquardt(
     max_iter: int,
     lam0: float = 1e-3,
     ftol: float = 1e-6,
-    block: int = 256,
+    block: int | None = None,
 ) -> tuple[LobeState, LMReport]:
     """Minimise the residuals of :func:`_residuals` for all texels at once.
 
@@ -237,20 +242,24 @@ def levenberg_marquardt(
     lam0 : initial damping
     ftol : a texel converges when an accepted step lowers its cost by less than
         ``ftol * cost + 1e-14``, or when its damping exceeds 1e8
-    block : texels per block (independent problems; the size only sets cache use)
+    block : texels per block (independent problems; the size only sets cache use and
+        memory); default ``65536 / K`` within [4, 256]
 
     Returns
     -------
     (final state, :class:`LMReport`)
     """
     N = state.la.shape[0]
+    if block is None:
+        block = int(np.clip(65536 // max(data.g.shape[1], 1), 4, 256))
     out = state.copy()
     cost = np.zeros(N)
+    data_cost = np.zeros(N)
     iters = np.zeros(N, np.int32)
     conv = np.zeros(N, bool)
     for s in range(0, N, block):
         idx = np.arange(s, min(s + block, N))
-        st, c, it, cv = _lm_block(data.take(idx), state.take(idx), max_iter, lam0, ftol)
+        st, c, dc, it, cv = _lm_block(data.take(idx) if block < N else data, state.take(idx), max_iter, lam0, ftol)
         out.put(idx, st)
-        cost[idx], iters[idx], conv[idx] = c, it, cv
-    return out, LMReport(cost=cost, iterations=iters, converged=conv)
+        cost[idx], data_cost[idx], iters[idx], conv[idx] = c, dc, it, cv
+    return out, LMReport(cost=cost, data_cost=data_cost, iterations=iters, converged=conv)
