@@ -18,10 +18,12 @@ from .fit import (
     FitResult,
     canonical_frame,
     fit_lumitexels,
+    shutdown_pool,
 )
 
 __all__ = [
     "fit_lumitexels",
+    "shutdown_pool",
     "FitConfig",
     "FitResult",
     "canonical_frame",

@@ -31,12 +31,13 @@ process pool (spawned processes, one BLAS/OpenMP thread each).
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import os
 import threading
 import weakref
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -107,6 +108,16 @@ class FitConfig:
     """Upper bound of the RGB diffuse albedo (None: non-negative only)."""
     rho_s_max: float | None = RHO_S_MAX
     """Upper bound of the RGB specular albedo (None: non-negative only)."""
+
+    @classmethod
+    def accurate(cls, **overrides) -> "FitConfig":
+        """The default plus one LM iteration on every LED above ``1e-4`` of the peak (~4x slower).
+
+        On independent per-LED noise (the synthetic benchmark) this matches the
+        full-lumitexel reference's accuracy; on decoded lumitexels, whose errors are
+        smooth across LEDs, the default is as good (see docs/fitting.md).
+        """
+        return cls(**{"polish_iterations": 1, **overrides})
 
 
 @dataclass
@@ -394,6 +405,11 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
     out = _empty_result(N)
     if N == 0:
         return out
+    for name, a in (("diffuse", diffuse), ("specular", specular), ("measurements_rgb", measurements_rgb)):
+        if a is not None and not np.all(np.isfinite(a)):
+            raise InputError(f"{name} holds NaN or infinite values")
+    diffuse = np.maximum(diffuse, 0)
+    specular = np.maximum(specular, 0)
     wo = view_direction(rig, pos).astype(np.float64)
     wo /= np.linalg.norm(wo, axis=1, keepdims=True)
     if ctx.table is not None and ctx.table.covers(pos):
@@ -401,7 +417,7 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
     else:
         A, u, cone = group_basis(rig, ctx.layout, pos)
     dfit = fit_diffuse(A, u, cone, diffuse, wo)
-    y_full = np.asarray(specular)
+    y_full = specular
     ymax = np.max(y_full, axis=1)
     has_spec = ymax > cfg.specular_floor
     status = np.where(dfit.ok, 0, NO_DIFFUSE).astype(np.uint8)
@@ -443,6 +459,9 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
 
 # ----------------------------------------------------------------------------- pool
 _WORKER_CTX: FitContext | None = None
+_POOL = None
+_POOL_KEY = None
+_POOL_LOCK = threading.Lock()
 
 
 def _worker_init(ctx: FitContext) -> None:
@@ -451,27 +470,61 @@ def _worker_init(ctx: FitContext) -> None:
 
 
 def _worker_run(args):
-    start, pos, dif, spe, meas = args
-    return start, fit_chunk(_WORKER_CTX, pos, dif, spe, meas)
+    start, table, pos, dif, spe, meas = args
+    ctx = replace(_WORKER_CTX, table=table)
+    return start, fit_chunk(ctx, pos, dif, spe, meas)
 
 
-def _make_pool(workers: int, ctx: FitContext):
-    """A spawn-context pool whose processes run one BLAS/OpenMP thread each."""
+def _digest(a) -> str:
+    return "-" if a is None else hashlib.sha1(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+def _pool_for(workers: int, ctx: FitContext):
+    """A process pool for ``ctx`` (without its interpolation table, which travels with each task).
+
+    The pool is kept for later calls with the same rig, configuration, patterns
+    and LED colours (spawning costs ~1 s); :func:`shutdown_pool` ends it, and it
+    ends with this process.
+    """
+    global _POOL, _POOL_KEY
     import multiprocessing as mp
 
-    with _ENV_LOCK:  # the children read the thread counts from the environment at start
-        saved = {k: os.environ.get(k) for k in _THREAD_ENV}
-        try:
-            for k in _THREAD_ENV:
-                os.environ[k] = "1"
-            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(ctx,))
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
-    return pool
+    key = (workers, _rig_key(ctx.rig), ctx.config, _digest(ctx.patterns), _digest(ctx.led_intensity_rgb))
+    with _POOL_LOCK:
+        if _POOL is not None and _POOL_KEY == key:
+            return _POOL
+        if _POOL is not None:
+            _POOL.terminate()
+            _POOL.join()
+            _POOL = None
+        static = replace(ctx, table=None)
+        with _ENV_LOCK:  # the children read the thread counts from the environment at start
+            saved = {k: os.environ.get(k) for k in _THREAD_ENV}
+            try:
+                for k in _THREAD_ENV:
+                    os.environ[k] = "1"
+                _POOL = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(static,))
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
+        _POOL_KEY = key
+        return _POOL
+
+
+def shutdown_pool() -> None:
+    """End the worker processes kept by ``fit_lumitexels(..., workers > 1)`` (if any)."""
+    global _POOL, _POOL_KEY
+    with _POOL_LOCK:
+        if _POOL is not None:
+            _POOL.terminate()
+            _POOL.join()
+        _POOL, _POOL_KEY = None, None
+
+
+atexit.register(shutdown_pool)
 
 
 def _check_inputs(rig, positions_mm, diffuse, specular, measurements_rgb, patterns):
@@ -485,9 +538,8 @@ def _check_inputs(rig, positions_mm, diffuse, specular, measurements_rgb, patter
         raise InputError(f"diffuse lumitexels must be (N, G) = ({N}, {G}) for this device, got {diffuse.shape}")
     if specular.shape != (N, L):
         raise InputError(f"specular lumitexels must be (N, L) = ({N}, {L}) for this device, got {specular.shape}")
-    for name, a in (("positions_mm", positions_mm), ("diffuse", diffuse), ("specular", specular)):
-        if not np.all(np.isfinite(a)):
-            raise InputError(f"{name} holds NaN or infinite values")
+    if not np.all(np.isfinite(positions_mm)):
+        raise InputError("positions_mm holds NaN or infinite values")
     if (measurements_rgb is None) != (patterns is None):
         raise InputError("measurements_rgb and patterns go together: give both or neither")
     if measurements_rgb is not None:
@@ -497,9 +549,7 @@ def _check_inputs(rig, positions_mm, diffuse, specular, measurements_rgb, patter
         K = patterns.shape[0]
         if measurements_rgb.shape != (N, K, 3):
             raise InputError(f"measurements_rgb must be (N, K, 3) = ({N}, {K}, 3), got {measurements_rgb.shape}")
-        if not np.all(np.isfinite(measurements_rgb)):
-            raise InputError("measurements_rgb holds NaN or infinite values")
-    return positions_mm, np.maximum(diffuse, 0), np.maximum(specular, 0), measurements_rgb, patterns
+    return positions_mm, diffuse, specular, measurements_rgb, patterns
 
 
 def fit_lumitexels(
@@ -532,7 +582,9 @@ def fit_lumitexels(
 
     Returns
     -------
-    :class:`FitResult`; negative lumitexel values are clipped to 0 first.
+    :class:`FitResult`; negative lumitexel values are clipped to 0 first.  With
+    ``workers > 1`` the worker processes are kept for later calls with the same
+    rig and settings (:func:`shutdown_pool` ends them).
 
     Raises
     ------
@@ -566,12 +618,13 @@ def fit_lumitexels(
         for s, e in chunks:
             store(s, fit_chunk(ctx, *item(s, e)[1:]))
     else:
-        pool = _make_pool(min(int(workers), len(chunks)), ctx)
+        pool = _pool_for(int(workers), ctx)
+        tasks = ((s, ctx.table) + item(s, e)[1:] for s, e in chunks)
         try:
-            for start, part in pool.imap_unordered(_worker_run, (item(s, e) for s, e in chunks)):
+            for start, part in pool.imap_unordered(_worker_run, tasks):
                 store(start, part)
-        finally:
-            pool.terminate()
-            pool.join()
+        except BaseException:
+            shutdown_pool()  # a failed or interrupted call leaves no busy workers behind
+            raise
     out = {k: (v.astype(np.float32) if k in _FLOAT_FIELDS else v) for k, v in res.items()}
     return FitResult(**out)

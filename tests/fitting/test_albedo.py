@@ -8,7 +8,7 @@ from scipy.optimize import lsq_linear
 
 from svbrdf_tool.fitting.albedo import box_lsq_2, rgb_albedo
 
-from .synth import random_texels, render_rgb
+from svbrdf_tool.fitting.synthetic import random_texels, render_rgb
 
 ATOL_QP = 1e-9  # exact active-set enumeration against scipy's bounded least squares (float64)
 RTOL_RGB = 1e-4  # float32 basis on 12,288 LEDs against the float64 renders

@@ -24,7 +24,7 @@ from svbrdf_tool.fitting import (
 )
 from svbrdf_tool.physics import ALPHA_MAX, ALPHA_MIN
 
-from .synth import angle_deg, canonical_truth, random_texels, render, render_rgb
+from svbrdf_tool.fitting.synthetic import angle_deg, canonical_truth, random_texels, render, render_rgb
 
 N = 300
 NOISE = 0.02

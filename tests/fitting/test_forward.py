@@ -16,7 +16,7 @@ from svbrdf_tool.fitting.forward import (
 )
 from svbrdf_tool.physics import ggx_specular_cos, light_geometry, lumitexel_basis, view_direction
 
-from .synth import random_texels
+from svbrdf_tool.fitting.synthetic import random_texels
 
 RTOL_F32 = 2e-6  # float32 geometry against the float64 physics: a few ulps of float32 per factor
 RTOL_F32_LOBE = 2e-5  # the specular product of ~10 float32 factors, relative to the texel's peak

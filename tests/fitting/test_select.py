@@ -6,7 +6,7 @@ import numpy as np
 
 from svbrdf_tool.fitting.select import LedTables, select_leds
 
-from .synth import random_texels, render
+from svbrdf_tool.fitting.synthetic import random_texels, render
 
 
 def test_subsets_are_nested_cover_the_lobe_and_are_deterministic(rig32, rig64):

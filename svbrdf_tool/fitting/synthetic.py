@@ -1,4 +1,8 @@
-"""Synthetic lumitexels with known parameters, rendered by the shared physics (float64).
+"""Synthetic lumitexels with known parameters, rendered by the shared physics: for checking a fit.
+
+Used by the fitting tests and ``benchmarks/bench_fitting.py``; also useful to
+check :func:`~svbrdf_tool.fitting.fit_lumitexels` on another device.  Render with
+a float64 rig (``Rig.from_device(device, dtype=np.float64)``).
 
 Parameter distribution (DESIGN.md section 3 ranges, as the training data of Kang et
 al.): alphas log-uniform in [0.006, 0.503], a pair redrawn while both exceed 0.35;
