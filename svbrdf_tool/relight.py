@@ -141,7 +141,7 @@ class RelitImage:
 
 
 def resolve_pattern(device: Device, pattern=None, row: int | None = None, led: int | None = None,
-                    pattern_seed: int | None = None) -> tuple[np.ndarray, dict]:
+                    pattern_seed: int | None = None, pattern_kind: str = "uniform") -> tuple[np.ndarray, dict]:
     """One physical pattern (L,) float32 from exactly one of: a patterns file/array (+ row), an LED index, a seed.
 
     ``pattern_seed`` gives the seeded random pattern of :func:`svbrdf_tool.simulate.random_pattern`
@@ -160,7 +160,8 @@ def resolve_pattern(device: Device, pattern=None, row: int | None = None, led: i
     if pattern_seed is not None:
         from .simulate import random_pattern
 
-        return random_pattern(int(pattern_seed), L), {"kind": "seed", "pattern_seed": int(pattern_seed)}
+        return (random_pattern(int(pattern_seed), L, pattern_kind),
+                {"kind": "seed", "pattern_seed": int(pattern_seed), "pattern_kind": pattern_kind})
     if isinstance(pattern, np.ndarray):
         P = np.asarray(pattern, np.float32)
         P = P[None] if P.ndim == 1 else P
@@ -183,11 +184,20 @@ def load_maps(recon_dir) -> SVBRDF:
     return SVBRDF.load(recon_dir)
 
 
-def default_device_for(svbrdf: SVBRDF) -> str:
-    """The device recorded with the maps (``svbrdf.json`` ``device``) if it is a preset, else lightstage-12288."""
+def default_device_for(svbrdf: SVBRDF, maps_dir=None):
+    """The device recorded with the maps, else ``builtin:lightstage-12288``.
+
+    ``svbrdf.json`` ``device`` is ``builtin:NAME`` or a device.json path relative to
+    the maps folder (the simulator's ``gt/`` records ``../device.json`` when the scan
+    carries a device copy).
+    """
     ref = svbrdf.meta.get("device")
     if isinstance(ref, str) and ref.startswith("builtin:"):
         return ref
+    if isinstance(ref, str) and maps_dir is not None:
+        path = Path(maps_dir) / ref
+        if path.is_file():
+            return path
     return "builtin:lightstage-12288"
 
 
@@ -243,15 +253,16 @@ def write_image(path, image: np.ndarray, mask: np.ndarray | None = None) -> Path
 
 
 def relight_to_file(recon_dir, output, device=None, pattern=None, row=None, led=None, pattern_seed=None,
-                    units: str = "device", exposure_s=None, camera_scale: float = 1.0, workers: int | None = None,
-                    progress: bool = True) -> dict:
+                    pattern_kind: str = "uniform", units: str = "device", exposure_s=None, camera_scale: float = 1.0,
+                    workers: int | None = None, progress: bool = True) -> dict:
     """Load ``recon_dir``, relight it (:func:`relight`) and write ``output``; returns a summary dict."""
     from .simulate.render import default_workers
 
     t0 = time.perf_counter()
     sv = load_maps(recon_dir)
-    dev = load_device(device if device is not None else default_device_for(sv))
-    p, src = resolve_pattern(dev, pattern=pattern, row=row, led=led, pattern_seed=pattern_seed)
+    dev = load_device(device if device is not None else default_device_for(sv, recon_dir))
+    p, src = resolve_pattern(dev, pattern=pattern, row=row, led=led, pattern_seed=pattern_seed,
+                             pattern_kind=pattern_kind)
     res = relight(sv, dev, p, units=units, exposure_s=exposure_s, camera_scale=camera_scale,
                   workers=default_workers() if workers is None else workers, progress=progress)
     write_image(output, res.image, res.mask)
@@ -312,7 +323,7 @@ def _holdout_capture(scan, index: int):
     if not frames:
         raise InputError(f"meta.holdout.captures[{index}] has no frames", scan.manifest_path)
     info = {"kind": "holdout", "index": index, "pattern_row": row, "pattern_seed": cap.get("pattern_seed"),
-            "used_for_reconstruction": False}
+            "pattern_kind": cap.get("pattern_kind"), "used_for_reconstruction": False}
     return Capture(index=index, pattern=row, frames=tuple(frames)), P[row], info
 
 

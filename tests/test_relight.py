@@ -31,7 +31,7 @@ def scans(tmp_path_factory):
     """A noise-free and a noisy wood scan (same seed, same material) with 2 held-out captures, and leather."""
     root = tmp_path_factory.mktemp("relight")
     kw = dict(device="builtin:lightstage-mini", n_patterns=3, resolution=32, camera_scale=CAMERA_SCALE,
-              holdout=2, seed=1, workers=1, progress=False)
+              holdout=2, holdout_kind="sparse", seed=1, workers=1, progress=False)
     simulate(root / "clean", material="wood", noise=False, **kw)
     simulate(root / "noisy", material="wood", noise=True, dark=True, **kw)
     simulate(root / "other", material="leather", noise=False, **kw)
@@ -111,7 +111,7 @@ def test_relight_reproduces_a_simulated_holdout_frame(scans):
     cap = doc["meta"]["holdout"]["captures"][1]
     out = scans / "relit.exr"
     info = relight_to_file(scans / "clean" / "gt", out, device=scans / "clean" / "device.json",
-                           pattern_seed=cap["pattern_seed"], units="camera", exposure_s=cap["frames"][0]["exposure_s"],
+                           pattern_seed=cap["pattern_seed"], pattern_kind=cap["pattern_kind"], units="camera", exposure_s=cap["frames"][0]["exposure_s"],
                            workers=1, progress=False)
     assert info["units"] == "camera"
     relit = read_image(out, channels=3)
@@ -124,6 +124,7 @@ def test_validate_ground_truth_against_its_own_scan(scans, tmp_path):
     fig = tmp_path / "fig.png"
     r = validate(scans / "clean" / "gt", scans / "clean", holdout=0, output=fig, workers=1, progress=False)
     assert r["capture"]["kind"] == "holdout" and r["capture"]["used_for_reconstruction"] is False
+    assert r["capture"]["pattern_kind"] == "sparse"
     assert r["ssim"] > 0.999 and r["psnr_db"] > 45  # noise-free: only 16-bit quantisation differs
     noisy = validate(scans / "noisy" / "gt", scans / "noisy", holdout=0, workers=1, progress=False)
     assert 0.9 < noisy["ssim"] < r["ssim"] and noisy["psnr_db"] < r["psnr_db"]
@@ -157,10 +158,13 @@ def test_validate_errors(scans, kw, match):
 
 # --------------------------------------------------------------------- CLI
 def test_relight_and_validate_cli(scans, tmp_path, capsys):
-    code, out, err = _run(capsys, "relight", scans / "clean" / "gt", "--led", 3, "--camera-scale", 0.25,
+    code, out, err = _run(capsys, "relight", scans / "clean" / "gt", "--led", 3,
                           "--workers", 1, "-o", tmp_path / "led.png", "-q")
     assert code == 0, err
-    assert json.loads(out)["pattern"] == {"kind": "led", "led": 3} and (tmp_path / "led.png").exists()
+    info = json.loads(out)
+    assert info["pattern"] == {"kind": "led", "led": 3} and (tmp_path / "led.png").exists()
+    # the default device is the scan's (gt/svbrdf.json records ../device.json): mini with the 64^2 camera
+    assert info["device"] == "lightstage-mini" and info["size"] == [64, 64]
     code, out, err = _run(capsys, "validate", scans / "clean" / "gt", scans / "clean", "--holdout", 1,
                           "--workers", 1, "-o", tmp_path / "v.png", "-q")
     assert code == 0, err

@@ -19,13 +19,14 @@ import click
 @click.option("--seed", default=0, show_default=True, type=int, help="Seeds the material, random patterns and noise.")
 @click.option("--camera-scale", default=1.0, show_default=True, type=click.FloatRange(0, 4, min_open=True), help="Scale the camera resolution (the scan then carries a device.json).")
 @click.option("--holdout", default=0, show_default=True, type=click.IntRange(0, 1024), help="Extra held-out validation captures (meta.holdout, not used by reconstruction).")
+@click.option("--holdout-kind", default="uniform", show_default=True, type=click.Choice(["uniform", "sparse"]), help="Random patterns of the held-out captures: every LED at a random level, or ~2 % of the LEDs on (sharp highlights).")
 @click.option("--dark", is_flag=True, help="Add a fixed-pattern dark current and write a dark frame.")
 @click.option("--workers", type=click.IntRange(1, 256), help="Rendering processes (default: the CPUs available).")
 @click.option("--chunk", default=256, show_default=True, type=click.IntRange(1, 1 << 16), help="Pixels per rendering chunk (bounds memory: ~chunk x LEDs x 150 bytes).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT even if it is not an earlier scan.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def command(material, maps_dir, device, patterns, n_patterns, out_dir, resolution, exposures, noise, fmt, seed,
-            camera_scale, holdout, dark, workers, chunk, overwrite, quiet):
+            camera_scale, holdout, holdout_kind, dark, workers, chunk, overwrite, quiet):
     """Render a simulated scan of a material into OUT: frames/, scan.json, patterns.npy, gt/.
 
     Give --material NAME (a built-in procedural material) or --maps DIR.  Each
@@ -37,7 +38,8 @@ def command(material, maps_dir, device, patterns, n_patterns, out_dir, resolutio
     res = simulate(
         out_dir, material=material, maps=maps_dir, device=device, patterns=patterns, n_patterns=n_patterns,
         resolution=resolution, exposures=exposures, noise=noise, fmt=fmt, seed=seed, camera_scale=camera_scale,
-        holdout=holdout, dark=dark, workers=workers, chunk=chunk, overwrite=overwrite, progress=not quiet,
+        holdout=holdout, holdout_kind=holdout_kind, dark=dark, workers=workers, chunk=chunk, overwrite=overwrite,
+        progress=not quiet,
     )
     for note in res.notes:
         click.echo(f"note: {note}", err=True)

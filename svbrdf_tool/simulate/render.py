@@ -266,6 +266,9 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "N
 
 
 def _init_worker(rig, weights):
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent (cancels, cleans up)
     _WORKER["rig"] = rig
     _WORKER["weights"] = weights
 

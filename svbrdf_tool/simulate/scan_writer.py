@@ -68,6 +68,9 @@ IN_MEMORY_BYTES = 1 << 30
 #: Seeds of random patterns: capture i of a scan with seed S uses pattern seed S * 1024 + i;
 #: held-out capture i uses HOLDOUT_SEED_BASE + S * 1024 + i (reproducible with ``relight --pattern-seed``).
 HOLDOUT_SEED_BASE = 1 << 30
+#: Kinds of random patterns (:func:`random_pattern`) and the share of LEDs on in a sparse one.
+PATTERN_KINDS = ("uniform", "sparse")
+SPARSE_FRACTION = 0.02
 
 
 @dataclass(frozen=True)
@@ -122,15 +125,27 @@ class SimulationResult:
 
 
 # ------------------------------------------------------------------ patterns
-def random_pattern(pattern_seed: int, n_leds: int) -> np.ndarray:
-    """One seeded random physical pattern (L,) float32, uniform on the 8-bit grid of [0, 1]."""
+def random_pattern(pattern_seed: int, n_leds: int, kind: str = "uniform") -> np.ndarray:
+    """One seeded random physical pattern (L,) float32 on the 8-bit grid of [0, 1].
+
+    ``kind="uniform"``: every LED at a uniform random level.  ``kind="sparse"``: each
+    LED on with probability :data:`SPARSE_FRACTION` at a level in [128/255, 1], the
+    rest off (at least one on): distinct highlights, a sharper validation pattern.
+    """
+    if kind not in PATTERN_KINDS:
+        raise InputError(f"unknown pattern kind '{kind}'; valid kinds: {', '.join(PATTERN_KINDS)}")
     rng = np.random.default_rng([int(pattern_seed), 0x5A77E27])
-    return (rng.integers(0, LEVELS + 1, n_leds) / LEVELS).astype(np.float32)
+    if kind == "uniform":
+        return (rng.integers(0, LEVELS + 1, n_leds) / LEVELS).astype(np.float32)
+    on = rng.random(n_leds) < SPARSE_FRACTION
+    on[rng.integers(n_leds)] = True
+    levels = rng.integers(LEVELS // 2 + 1, LEVELS + 1, n_leds) / LEVELS
+    return np.where(on, levels, 0.0).astype(np.float32)
 
 
-def random_patterns(pattern_seeds, n_leds: int) -> np.ndarray:
+def random_patterns(pattern_seeds, n_leds: int, kind: str = "uniform") -> np.ndarray:
     """(len(pattern_seeds), L) float32 random patterns, one per seed (see :func:`random_pattern`)."""
-    return quantize(np.stack([random_pattern(s, n_leds) for s in pattern_seeds]))
+    return quantize(np.stack([random_pattern(s, n_leds, kind) for s in pattern_seeds]))
 
 
 def capture_pattern_seeds(seed: int, n: int) -> list[int]:
@@ -282,6 +297,7 @@ def simulate(
     seed: int = 0,
     camera_scale: float = 1.0,
     holdout: int = 0,
+    holdout_kind: str = "uniform",
     dark: bool = False,
     sensor: SensorModel = SensorModel(),
     workers: int | None = None,
@@ -321,6 +337,8 @@ def simulate(
         carries a device.json with the scaled camera.
     holdout : int
         Extra held-out validation captures under random patterns (``meta.holdout``).
+    holdout_kind : "uniform" or "sparse"
+        The kind of their random patterns (:func:`random_pattern`).
     dark : bool
         Add a fixed-pattern dark current and write a dark frame.
     workers : int, optional
@@ -336,6 +354,8 @@ def simulate(
         raise InputError(f"camera scale must be in (0, 4], got {camera_scale}")
     if holdout < 0 or holdout > 1024:
         raise InputError(f"holdout must be 0..1024, got {holdout}")
+    if holdout_kind not in PATTERN_KINDS:
+        raise InputError(f"unknown pattern kind '{holdout_kind}'; valid kinds: {', '.join(PATTERN_KINDS)}")
     fixed_exposures = _parse_exposures(exposures)
     dev0 = load_device(device)
     dev = scaled_device(dev0, float(camera_scale))
@@ -349,7 +369,8 @@ def simulate(
         svbrdf, source = _load_material(material, maps, resolution, seed, dev)
         t_material = time.perf_counter() - t0
         hold_seeds = holdout_pattern_seeds(seed, holdout)
-        P_hold = random_patterns(hold_seeds, dev.n_leds) if holdout else np.zeros((0, dev.n_leds), np.float32)
+        P_hold = (random_patterns(hold_seeds, dev.n_leds, holdout_kind) if holdout
+                  else np.zeros((0, dev.n_leds), np.float32))
         P_all = np.concatenate([P, P_hold]) if holdout else P
         K_all = P_all.shape[0]
         H, W = dev.camera.height, dev.camera.width
@@ -417,6 +438,7 @@ def simulate(
                 cap = {"pattern": row, "frames": frames}
                 if is_hold:
                     cap["pattern_seed"] = hold_seeds[row]
+                    cap["pattern_kind"] = holdout_kind
                     hold_caps.append(cap)
                 else:
                     captures.append(cap)
@@ -444,7 +466,10 @@ def simulate(
         if ref is None:
             dev.save(tmp / "device.json")
             ref = "device.json"
-        gt = replace(svbrdf, meta={**svbrdf.meta, "device": ref, "written_by": "svbrdf-tool simulate"})
+        # svbrdf.json "device": builtin:NAME, or a path relative to the maps folder (relight's default device)
+        gt_dev = ref if ref.startswith("builtin:") else f"../{ref}"
+        gt = replace(svbrdf, meta={**svbrdf.meta, "device": gt_dev, "device_fingerprint": dev.fingerprint,
+                                   "written_by": "svbrdf-tool simulate"})
         gt.save(tmp / "gt")
         timings["ground_truth"] = time.perf_counter() - t0
 

@@ -145,6 +145,17 @@ def test_random_and_holdout_patterns_are_reproducible(clean_scan, mini):
     assert len(doc["captures"]) == len(P)  # held-out captures are not in captures
 
 
+def test_sparse_random_patterns():
+    p = random_pattern(7, 12288, "sparse")
+    on = p > 0
+    assert 0.01 < on.mean() < 0.03 and p[on].min() >= 128 / 255 and p.max() <= 1
+    np.testing.assert_array_equal(p, random_pattern(7, 12288, "sparse"))
+    assert not np.array_equal(p, random_pattern(8, 12288, "sparse"))
+    assert (random_pattern(3, 5, "sparse") > 0).any()  # at least one LED on
+    with pytest.raises(InputError, match="valid kinds"):
+        random_pattern(1, 10, "dense")
+
+
 def test_colour_matrix_flat_field_and_dark_frame_invert_exactly(tmp_path, mini):
     dev = scaled_device(mini, CAMERA_SCALE)
     H, W = dev.camera.height, dev.camera.width
