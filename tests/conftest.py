@@ -125,3 +125,40 @@ def single_torch_thread():
         yield
     finally:
         torch.set_num_threads(before)
+
+
+# --------------------------------------------------------------------------- pipeline fixtures
+# A tiny trained model and a small simulated scan, built once per test session and
+# shared by the pipeline, production and regression tests (about 40 s together).
+
+_TRAIN_MISSING = _TORCH_MISSING or importlib.util.find_spec("onnx") is None
+
+
+@pytest.fixture(scope="session")
+def tiny_model_dir(tmp_path_factory) -> Path:
+    """A model package of the ``tiny`` config (lightstage-mini, 8 patterns, 4 experts), trained and exported here."""
+    if _TRAIN_MISSING:
+        pytest.skip("training needs torch and onnx (the train extra)")
+    from svbrdf_tool.export.package import export_run
+    from svbrdf_tool.training.config import load_config
+    from svbrdf_tool.training.trainer import train
+
+    root = tmp_path_factory.mktemp("tiny-model")
+    with single_torch_thread():
+        train(load_config("tiny"), root / "run", progress=False, command="tests/conftest.py tiny_model_dir")
+    export_run(root / "run", root / "model")
+    return root / "model"
+
+
+@pytest.fixture(scope="session")
+def mini_scan_dir(tmp_path_factory, tiny_model_dir) -> Path:
+    """A noisy 16-bit scan of procedural brushed metal on lightstage-mini under the tiny model's patterns.
+
+    Texture 48 x 48, camera at half scale (128 x 128), 2 held-out captures.
+    """
+    from svbrdf_tool.simulate import simulate
+
+    out = tmp_path_factory.mktemp("mini-scan") / "brushed"
+    simulate(out, material="brushed", device="builtin:lightstage-mini", patterns=tiny_model_dir / "patterns.npy",
+             resolution=48, camera_scale=0.5, holdout=2, seed=3, workers=1, progress=False)
+    return out
