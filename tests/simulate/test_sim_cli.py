@@ -48,3 +48,25 @@ def test_simulate_errors_are_one_line(tmp_path, capsys, args, needle):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], err
     assert not (tmp_path / "s").exists()
+
+
+def test_package_is_callable_as_simulate(tmp_path):
+    import importlib
+
+    import svbrdf_tool
+
+    importlib.import_module("svbrdf_tool.simulate")  # the package attribute is now the module ...
+    assert callable(svbrdf_tool.simulate)  # ... which forwards to simulate()
+    res = svbrdf_tool.simulate(tmp_path / "s", material="paper", device="builtin:lightstage-mini", n_patterns=1,
+                               resolution=8, camera_scale=0.0625, noise=False, workers=1, progress=False)
+    assert res.n_captures == 1 and (tmp_path / "s" / "scan.json").exists()
+
+
+def test_runtime_modules_import_without_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys; import svbrdf_tool.simulate, svbrdf_tool.relight, svbrdf_tool.cli.simulate, "
+            "svbrdf_tool.cli.relight, svbrdf_tool.cli.validate; print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
