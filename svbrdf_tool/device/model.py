@@ -107,8 +107,24 @@ class Device:
     @functools.cached_property
     def fingerprint(self) -> str:
         """sha256 over the canonical content (float64 little-endian arrays rounded to 1e-9, sorted keys)."""
-        h = hashlib.sha256()
-        h.update(b"svbrdf-tool/device/v1")
+        return _hash_parts(b"svbrdf-tool/device/v1", self._identity_parts())
+
+    @functools.cached_property
+    def lighting_fingerprint(self) -> str:
+        """sha256 of what a network trained for this device depends on.
+
+        The LEDs (positions, normals, intensities, angular profile, groups), the
+        camera centre (the view direction of every texel) and the sample region.
+        Camera intrinsics, resolution, distortion, radiometry and flat field are
+        left out: ingestion turns any camera's photographs into the same device-unit
+        measurements per texel, so one model serves every camera at that pose.
+        """
+        parts = {k: v for k, v in self._identity_parts().items()
+                 if k.startswith(("led_", "angular_")) or k == "sample_size_mm"}
+        parts["camera.centre_mm"] = self.camera.centre_mm
+        return _hash_parts(b"svbrdf-tool/device-lighting/v1", parts)
+
+    def _identity_parts(self) -> dict:
         parts = {
             "led_positions_mm": self.led_positions_mm,
             "led_normals": self.led_normals,
@@ -128,15 +144,7 @@ class Device:
             parts["angular_value"] = self.angular_value
         if self.flat_field is not None:
             parts["flat_field"] = self.flat_field
-        for key in sorted(parts):
-            a = np.ascontiguousarray(parts[key])
-            # floats rounded to 1e-9 so that last-bit differences between platforms
-            # (e.g. a computed focal length or rotation) do not change the identity
-            a = a.astype("<i8") if a.dtype.kind in "iu" else (np.round(a.astype("<f8"), 9) + 0.0)
-            h.update(key.encode())
-            h.update(str(a.shape).encode())
-            h.update(a.tobytes())
-        return h.hexdigest()
+        return parts
 
     def to_json(self, arrays_file: str | None = None) -> dict:
         leds: dict = {"count": self.n_leds}
@@ -188,6 +196,20 @@ class Device:
             doc["radiometry"]["flat_field"] = ff.name
         path.write_text(json.dumps(doc, indent=1) + "\n")
         return path
+
+
+def _hash_parts(tag: bytes, parts: dict) -> str:
+    h = hashlib.sha256()
+    h.update(tag)
+    for key in sorted(parts):
+        a = np.ascontiguousarray(parts[key])
+        # floats rounded to 1e-9 so that last-bit differences between platforms
+        # (e.g. a computed focal length or rotation) do not change the identity
+        a = a.astype("<i8") if a.dtype.kind in "iu" else (np.round(a.astype("<f8"), 9) + 0.0)
+        h.update(key.encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _array(doc_leds: dict, npz, key: str, path, shape_tail, dtype, default=None, n=None):
