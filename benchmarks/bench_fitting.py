@@ -4,7 +4,7 @@ The same texels -- random DESIGN.md parameters on lightstage-12288, lumitexels
 rendered by the shared physics with 2 % multiplicative noise -- are fitted by
 
 - ``fit_lumitexels`` (the batched fitter) with the default configuration and the
-  ``accurate`` preset (plus a polishing stage on every lit LED), on all texels,
+  ``accurate`` preset (plus two iterations on every lit LED), on all texels,
   with ``--workers`` processes (cold: first call, with pool start and table
   build; warm: a second call) and with one process;
 - the reference (scipy L-BFGS-B per texel on the whole lumitexel, Kang et al.;
@@ -83,10 +83,10 @@ def run_reference(device_name, p, dg, sp, n, workers):
     wall = np.zeros(n)
     cpu = np.zeros(n)
     with mp.get_context("spawn").Pool(workers, initializer=_ref_init, initargs=(device_name,)) as pool:
-        for i, r, w, c in pool.imap_unordered(_ref_one, tasks):
+        for k, (i, r, w, c) in enumerate(pool.imap_unordered(_ref_one, tasks)):
             res[i], wall[i], cpu[i] = r, w, c
-            print(f"\r  reference {sum(x is not None for x in res)}/{n}", end="", file=sys.stderr, flush=True)
-    print(file=sys.stderr)
+            if (k + 1) % 10 == 0 or k + 1 == n:
+                print(f"  reference {k + 1}/{n} texels, {wall[: k + 1].mean():.2f} s each", file=sys.stderr, flush=True)
     return res, wall, cpu
 
 

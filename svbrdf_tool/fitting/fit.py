@@ -66,11 +66,11 @@ _ENV_LOCK = threading.Lock()
 class FitConfig:
     """Settings of the fit (recorded in reports)."""
 
-    k_core_coarse: int = 24
+    k_core_coarse: int = 16
     """LEDs around the peak in the coarse stage."""
     k_core_fine: int = 48
     """LEDs around the peak in the fine stage (the coarse core is its nearest part)."""
-    k_spread_coarse: int = 64
+    k_spread_coarse: int = 48
     """Subsampled lobe LEDs (above ``tau * max``) in the coarse stage."""
     k_spread_fine: int = 256
     """Subsampled lobe LEDs in the fine stage (a superset of the coarse ones)."""
@@ -78,9 +78,9 @@ class FitConfig:
     """Lobe threshold relative to the texel's brightest specular value (the spread's candidates)."""
     eps_rel: float = 1e-3
     """Floor of the log residuals, relative to the texel's brightest selected value."""
-    coarse_iterations: int = 8
+    coarse_iterations: int = 6
     """LM iterations on the coarse subset."""
-    fine_iterations: int = 3
+    fine_iterations: int = 2
     """LM iterations on the fine subset."""
     polish_iterations: int = 0
     """LM iterations of an optional last stage on every LED with ``v > polish_tau`` (0: none)."""
@@ -111,13 +111,15 @@ class FitConfig:
 
     @classmethod
     def accurate(cls, **overrides) -> "FitConfig":
-        """The default plus one LM iteration on every LED above ``1e-4`` of the peak (~4x slower).
+        """The default plus two LM iterations on every lit LED (``v > 1e-5``) and no prior floor (~10x slower).
 
         On independent per-LED noise (the synthetic benchmark) this matches the
-        full-lumitexel reference's accuracy; on decoded lumitexels, whose errors are
-        smooth across LEDs, the default is as good (see docs/fitting.md).
+        full-lumitexel reference's accuracy: that noise averages down over every LED,
+        so all of them count.  Decoded lumitexels have errors that are smooth across
+        LEDs and do not average down, which is why the default uses a few hundred
+        (see docs/fitting.md).
         """
-        return cls(**{"polish_iterations": 1, **overrides})
+        return cls(**{"polish_iterations": 2, "polish_tau": 1e-5, "prior_floor_deg": 0.0, **overrides})
 
 
 @dataclass
@@ -191,6 +193,7 @@ _CACHE_LOCK = threading.Lock()
 _RIG_KEYS: dict = {}  # id(rig) -> (weakref, content key)
 _RIG_TABLES: "OrderedDict[str, dict]" = OrderedDict()  # content key -> tables, last used last
 _CACHE_RIGS = 4
+TABLE_MIN_TEXELS = 32  # fewer texels than this use the exact per-LED group basis
 
 
 def _rig_key(rig: Rig) -> str:
@@ -266,10 +269,7 @@ class FitContext:
                         lo = np.minimum(lo, [cached.x0 + cached.spacing, cached.y0 + cached.spacing])
                         ny, nx = cached.values.shape[:2]
                         hi = np.maximum(hi, [cached.x0 + (nx - 3) * cached.spacing, cached.y0 + (ny - 3) * cached.spacing])
-                    n_new = np.prod(np.floor(hi / config.table_spacing_mm) - np.floor(lo / config.table_spacing_mm) + 4)
-                    if cached is not None:
-                        n_new -= cached.values.shape[0] * cached.values.shape[1]
-                    if n_new < p.shape[0]:  # new nodes pay off when there are more texels than nodes
+                    if p.shape[0] >= TABLE_MIN_TEXELS:  # nodes are cached: they pay off over later calls
                         table = GroupBasisTable.build(
                             rig, layout, lo, hi, tkey[0], tkey[1], previous=cached
                         )

@@ -150,7 +150,7 @@ def specular_local(wi_loc, wo_loc, g, ax, ay):
 
 
 def dlog_specular(wi_loc, wo_loc, ax, ay, out=None):
-    """Analytic derivatives of ``log S`` (the specular term) per LED: (N, 5, K).
+    """Analytic derivatives of ``log S`` (the specular term) per LED: (5, N, K).
 
     Rows: rotations of the frame about its own t, b and n axes (radians; a
     rotation by ``delta`` about local axis ``e_k`` moves local vectors by
@@ -175,12 +175,12 @@ def dlog_specular(wi_loc, wo_loc, ax, ay, out=None):
     ----------
     wi_loc : (N, K, 3) local unit vectors to the LEDs; wo_loc : (N, 3) to the camera
     ax, ay : (N,)
-    out : optional (N, >= 5, K) array to write rows 0-4 into
+    out : optional (5, N, K) array to write into
     """
     dt = wi_loc.dtype
     N, K = wi_loc.shape[:2]
     if out is None:
-        out = np.empty((N, 5, K), dt)
+        out = np.empty((5, N, K), dt)
     wo = wo_loc.astype(dt)
     h = half_vector(wi_loc, wo[:, None, :])
     hx, hy, hz = h[..., 0], h[..., 1], h[..., 2]
@@ -190,13 +190,13 @@ def dlog_specular(wi_loc, wo_loc, ax, ay, out=None):
     ax2, ay2 = ax * ax, ay * ay
     tx, ty = hx * hx * iax2, hy * hy * iay2
     m4e = -4 / (tx + ty + hz * hz)
-    out[:, 0] = m4e * hy * hz * (iay2 - 1)
-    out[:, 1] = m4e * hx * hz * (1 - iax2)
-    out[:, 2] = m4e * hx * hy * (iax2 - iay2)
-    np.multiply(tx, -m4e, out=out[:, 3])
-    out[:, 3] -= 1
-    np.multiply(ty, -m4e, out=out[:, 4])
-    out[:, 4] -= 1
+    out[0] = m4e * hy * hz * (iay2 - 1)
+    out[1] = m4e * hx * hz * (1 - iax2)
+    out[2] = m4e * hx * hy * (iax2 - iay2)
+    np.multiply(tx, -m4e, out=out[3])
+    out[3] -= 1
+    np.multiply(ty, -m4e, out=out[4])
+    out[4] -= 1
     # G1(wi): per LED
     vx, vy, vz = wi_loc[..., 0], wi_loc[..., 1], wi_loc[..., 2]
     sx, sy = ax2 * vx * vx, ay2 * vy * vy
@@ -206,11 +206,11 @@ def dlog_specular(wi_loc, wo_loc, ax, ay, out=None):
     inv_vz = 1 / np.where(vz > 0, vz, 1)
     vzr = vz * inv_rd
     # rotations about t, b, n: dv = (0, vz, -vy), (-vz, 0, vx), (vy, -vx, 0)
-    out[:, 0] += vy * (inv_den - inv_vz - vzr * (ay2 - 1))
-    out[:, 1] += vx * (inv_vz - inv_den - vzr * (1 - ax2))
-    out[:, 2] -= vx * vy * (ax2 - ay2) * inv_rd
-    out[:, 3] -= sx * inv_rd
-    out[:, 4] -= sy * inv_rd
+    out[0] += vy * (inv_den - inv_vz - vzr * (ay2 - 1))
+    out[1] += vx * (inv_vz - inv_den - vzr * (1 - ax2))
+    out[2] -= vx * vy * (ax2 - ay2) * inv_rd
+    out[3] -= sx * inv_rd
+    out[4] -= sy * inv_rd
     # G1(wo) and 1 / (4 wo_z): one value per texel; d log G1(wo) - d log wo_z
     ox, oy, oz = wo[:, 0:1], wo[:, 1:2], wo[:, 2:3]
     osx, osy = ax2 * ox * ox, ay2 * oy * oy
@@ -218,11 +218,11 @@ def dlog_specular(wi_loc, wo_loc, ax, ay, out=None):
     o_den = 1 / np.maximum(oz + oroot, 1e-30)
     o_rd = o_den / np.maximum(oroot, 1e-30)
     ozr = oz * o_rd
-    out[:, 0] += oy * (o_den - ozr * (ay2 - 1))
-    out[:, 1] -= ox * (o_den + ozr * (1 - ax2))
-    out[:, 2] -= ox * oy * (ax2 - ay2) * o_rd
-    out[:, 3] -= osx * o_rd
-    out[:, 4] -= osy * o_rd
+    out[0] += oy * (o_den - ozr * (ay2 - 1))
+    out[1] -= ox * (o_den + ozr * (1 - ax2))
+    out[2] -= ox * oy * (ax2 - ay2) * o_rd
+    out[3] -= osx * o_rd
+    out[4] -= osy * o_rd
     return out
 
 

@@ -116,23 +116,34 @@ def _residuals(data: LobeData, state: LobeState):
 
 
 def _jacobian(data: LobeData, state: LobeState, pieces):
-    """(N, 6, K [+2]) float32: rows are parameters, columns residuals."""
+    """(6, N, K [+2]) float32: parameter-major (rows of one parameter are contiguous)."""
     wi_l, wo_l, ax, ay, S, m = pieces
     N, K = S.shape
     n_res = K + (2 if data.has_prior else 0)
-    J = np.zeros((N, N_PARAMS, n_res), DTYPE)
+    J = np.zeros((N_PARAMS, N, n_res), DTYPE)
     frac = data.w * m / (m + data.eps.astype(DTYPE)[:, None])  # d r / d log m
     frac[S <= 0] = 0
-    dlog_specular(wi_l, wo_l, ax, ay, out=J[:, :5, :K])
-    J[:, :5, :K] *= frac[:, None, :]
-    J[:, 5, :K] = frac
+    dlog_specular(wi_l, wo_l, ax, ay, out=J[:5, :, :K])
+    J[:5, :, :K] *= frac[None]
+    J[5, :, :K] = frac
     if data.has_prior:
         # d n / d omega = omega_b t - omega_t b (rotation of the frame about its own axes)
         t, b = state.frame[:, :, 0], state.frame[:, :, 1]
         dn = np.stack([-b, t, np.zeros_like(t)], -1)  # (N, 3, 3): columns d n / d omega_k
         dprior = np.einsum("nij,njk->nik", data.prior_whiten, np.einsum("nji,njk->nik", data.prior_basis, dn))
-        J[:, :3, K:] = dprior.transpose(0, 2, 1)
+        J[:3, :, K:] = dprior.transpose(2, 0, 1)
     return J
+
+
+def _normal_equations(J, r):
+    """``J J^T`` (N, 6, 6) and ``J r`` (N, 6) in float64 from the parameter-major (6, N, K) Jacobian."""
+    P, N = J.shape[:2]
+    H = np.empty((N, P, P))
+    for p in range(P):
+        row = np.einsum("nk,qnk->nq", J[p], J[p:])
+        H[:, p, p:] = row
+        H[:, p:, p] = row
+    return H, np.einsum("pnk,nk->np", J, r).astype(np.float64)
 
 
 def _step(state: LobeState, delta):
@@ -183,8 +194,7 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
             break
         d = data.take(active) if active.size < N else data
         st = state.take(active)
-        H = np.matmul(J, J.transpose(0, 2, 1)).astype(np.float64)
-        grad = np.matmul(J, r_act[:, :, None])[:, :, 0].astype(np.float64)
+        H, grad = _normal_equations(J, r_act)
         diag = np.einsum("nii->ni", H)
         mu = 1e-9 * (diag.sum(1, keepdims=True) + 1e-30)
         A = H + (lam[active, None] * diag + mu)[:, :, None] * eye
@@ -212,11 +222,11 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
             break
         # Jacobian at the accepted points; the old one where the step was rejected
         upd = ok & keep
-        J, r_act = J[keep], r_act[keep]
+        J, r_act = J[:, keep], r_act[keep]
         if upd.any():
             sel = np.nonzero(upd[keep])[0]
             where = np.nonzero(upd)[0]
-            J[sel] = _jacobian(d.take(where), trial.take(where), tuple(p[where] for p in pieces_new))
+            J[:, sel] = _jacobian(d.take(where), trial.take(where), tuple(p[where] for p in pieces_new))
             r_act[sel] = r_new[where]
         active = active[keep]
     state.frame = _reorthonormalise(state.frame)

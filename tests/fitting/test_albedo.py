@@ -7,7 +7,6 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from svbrdf_tool.fitting.albedo import box_lsq_2, rgb_albedo
-
 from svbrdf_tool.fitting.synthetic import random_texels, render_rgb
 
 ATOL_QP = 1e-9  # exact active-set enumeration against scipy's bounded least squares (float64)

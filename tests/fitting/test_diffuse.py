@@ -7,7 +7,6 @@ import pytest
 
 from svbrdf_tool.fitting.diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis
 from svbrdf_tool.physics import view_direction
-
 from svbrdf_tool.fitting.synthetic import angle_deg, random_texels, render
 
 TOL_EXACT_DEG = 1e-5  # noise-free: float32 lumitexels and float64 solve (measured ~1e-6)

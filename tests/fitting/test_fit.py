@@ -10,12 +10,13 @@ Targets (issue 3): normal median <= 0.1 degree, alpha relative error median
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
 from svbrdf_tool.errors import InputError
 from svbrdf_tool.fitting import (
-    INIT_FALLBACK,
     NO_DIFFUSE,
     NO_SIGNAL,
     NO_SPECULAR,
@@ -23,7 +24,6 @@ from svbrdf_tool.fitting import (
     fit_lumitexels,
 )
 from svbrdf_tool.physics import ALPHA_MAX, ALPHA_MIN
-
 from svbrdf_tool.fitting.synthetic import angle_deg, canonical_truth, random_texels, render, render_rgb
 
 N = 300
@@ -88,6 +88,18 @@ def test_output_is_canonical(noisy_fit):
     assert np.all(r.iterations > 0) and np.all(np.isfinite(r.cost))
     # residuals are ~ the noise level in log space
     assert 0.01 < np.median(r.residual_rms) < 0.04
+
+
+def test_accurate_preset_is_more_accurate(rig32, rig64, truth, noisy_fit):
+    """The polishing stage on every lit LED lowers the errors on independent per-LED noise."""
+    sub = {k: v[:120] for k, v in truth.items()}
+    dg, sp = render(rig64, truth, noise=NOISE, seed=52)
+    acc = fit_lumitexels(rig32, sub["pos"], dg[:120], sp[:120], config=FitConfig.accurate())
+    e_acc = errors(acc, sub)
+    fields = ("normal", "tangent", "ax", "ay", "rho_s_gray", "rho_d_gray")
+    e_def = errors(SimpleNamespace(**{f: getattr(noisy_fit, f)[:120] for f in fields}), sub)
+    assert np.median(e_acc["normal"]) < 0.8 * np.median(e_def["normal"])
+    assert np.median(e_acc["alpha"]) < 0.8 * np.median(e_def["alpha"])
 
 
 def test_noise_free_fit_is_exact(rig32, rig64, truth):

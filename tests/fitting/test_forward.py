@@ -15,7 +15,6 @@ from svbrdf_tool.fitting.forward import (
     to_local,
 )
 from svbrdf_tool.physics import ggx_specular_cos, light_geometry, lumitexel_basis, view_direction
-
 from svbrdf_tool.fitting.synthetic import random_texels
 
 RTOL_F32 = 2e-6  # float32 geometry against the float64 physics: a few ulps of float32 per factor
@@ -72,7 +71,7 @@ def test_dlog_specular_matches_central_differences(alphas):
     wo = _upper_unit(rng.normal(size=(N, 3)) * 0.4 + [0, 0, 1])
     ax, ay = np.full(N, alphas[0]), np.full(N, alphas[1])
     f = lambda wi_, wo_, ax_, ay_: np.log(ggx_specular_cos(wi_, wo_[:, None], ax_[:, None], ay_[:, None]))
-    J = dlog_specular(wi, wo, ax, ay)  # (N, 5, K)
+    J = dlog_specular(wi, wo, ax, ay)  # (5, N, K)
     base = f(wi, wo, ax, ay)
     assert np.all(np.isfinite(base))
     for k in range(3):  # rotations of the frame about its own axes
@@ -83,11 +82,11 @@ def test_dlog_specular_matches_central_differences(alphas):
         fp = f(wi @ Rp, np.einsum("ni,nij->nj", wo, Rp), ax, ay)
         fm = f(wi @ Rm, np.einsum("ni,nij->nj", wo, Rm), ax, ay)
         fd = (fp - fm) / (2 * d)
-        np.testing.assert_allclose(J[:, k], fd, rtol=RTOL_DERIV, atol=RTOL_DERIV * max(np.abs(fd).max(), 1.0))
+        np.testing.assert_allclose(J[k], fd, rtol=RTOL_DERIV, atol=RTOL_DERIV * max(np.abs(fd).max(), 1.0))
     for k, (sa, sb) in enumerate(((1, 0), (0, 1))):
         d = 1e-6
         fd = (f(wi, wo, ax * np.exp(sa * d), ay * np.exp(sb * d)) - f(wi, wo, ax * np.exp(-sa * d), ay * np.exp(-sb * d))) / (2 * d)
-        np.testing.assert_allclose(J[:, 3 + k], fd, rtol=RTOL_DERIV, atol=RTOL_DERIV * max(np.abs(fd).max(), 1.0))
+        np.testing.assert_allclose(J[3 + k], fd, rtol=RTOL_DERIV, atol=RTOL_DERIV * max(np.abs(fd).max(), 1.0))
 
 
 def test_float32_lobe_has_no_subnormals(rig32):

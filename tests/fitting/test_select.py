@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from svbrdf_tool.fitting.select import LedTables, select_leds
-
+from svbrdf_tool.fitting.select import LedTables, lit_leds, select_leds
 from svbrdf_tool.fitting.synthetic import random_texels, render
 
 
@@ -46,3 +45,20 @@ def test_neighbour_table_is_sorted_by_distance(rig32):
     # on the 10 mm grid of a panel, the 8 nearest others are at 10 and 14.1 mm
     interior = d[:, 8] < 15
     assert interior.mean() > 0.9
+
+
+def test_lit_leds_takes_every_led_above_the_threshold(rig32, rig64):
+    p = random_texels(30, seed=22)
+    _, spec = render(rig64, p)
+    tables = LedTables.build(rig32, 8)
+    buckets = lit_leds(spec, tables, 1e-4, cap=2000, sizes=(64, 512))
+    seen = np.concatenate([t for t, _ in buckets])
+    assert sorted(seen) == list(range(30))
+    for texels, sel in buckets:
+        for j, i in enumerate(texels):
+            lit = set(np.flatnonzero(spec[i] > 1e-4 * spec[i].max()))
+            got = set(sel.index[j][sel.valid[j]])
+            if len(lit) <= 2000:
+                assert got == lit
+            else:  # capped: a subsample of about the cap
+                assert got <= lit and 1500 < len(got) <= 2000
