@@ -2,7 +2,7 @@
 
 Entry point: :func:`fit_lumitexels` (see :mod:`.fit` for the method and the
 output conventions).  Parts: :mod:`.diffuse` (normal and gray rho_d),
-:mod:`.select` (the LEDs of the lobe), :mod:`.init` (closed-form lobe),
+:mod:`.leds` (the LEDs of the lobe), :mod:`.init` (closed-form lobe),
 :mod:`.lm` (batched Levenberg-Marquardt), :mod:`.albedo` (RGB albedos),
 :mod:`.reference` (the per-texel L-BFGS-B fit of Kang et al., for comparison).
 """

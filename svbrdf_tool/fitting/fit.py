@@ -4,7 +4,7 @@ Per texel (DESIGN.md sections 3 and 5; Ma et al. 2021, runtime section):
 
 1. normal and gray ``rho_d`` from the diffuse lumitexel (:mod:`.diffuse`: linear
    least squares on the fully lit LED groups, repeated as the horizon settles);
-2. the LEDs that carry the specular lobe (:mod:`.select`: the peak's neighbours
+2. the LEDs that carry the specular lobe (:mod:`.leds`: the peak's neighbours
    plus a subsample of the LEDs above ``tau * max``), a coarse and a fine subset;
 3. the lobe in closed form (:mod:`.init`: one weighted least-squares solve gives
    the normal, tangent, both alphas and ``rho_s``);
@@ -49,7 +49,7 @@ from .diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis
 from .forward import gathered_light_geometry, orthonormal_frame, specular_local, to_local
 from .init import ALPHA_START, closed_form_lobe
 from .lm import LobeData, LobeState, levenberg_marquardt
-from .select import LedTables, Selection, lit_leds, select_leds
+from .leds import LedTables, Selection, lit_leds, select_leds
 
 # status bits (FitResult.status)
 NO_DIFFUSE = 1  #: no usable diffuse signal: rho_d = 0, normal from the specular lobe
@@ -461,6 +461,7 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
 _WORKER_CTX: FitContext | None = None
 _POOL = None
 _POOL_KEY = None
+_POOL_USERS = 0
 _POOL_LOCK = threading.Lock()
 
 
@@ -469,9 +470,28 @@ def _worker_init(ctx: FitContext) -> None:
     _WORKER_CTX = ctx
 
 
+_WORKER_SHM: dict = {}  # name -> SharedMemory attached in this worker (the current call's only)
+
+
+def _shared_view(ref):
+    """The array behind ``ref = (name, shape, dtype)``, attaching its shared memory once per call."""
+    from multiprocessing import shared_memory
+
+    name, shape, dtype = ref
+    shm = _WORKER_SHM.get(name)
+    if shm is None:
+        for old in _WORKER_SHM.values():  # a new call: let go of the previous one's blocks
+            old.close()
+        _WORKER_SHM.clear()
+        # the parent owns and unlinks the block (spawned workers share its resource tracker)
+        shm = _WORKER_SHM[name] = shared_memory.SharedMemory(name=name)
+    return np.ndarray(shape, dtype=dtype, buffer=shm.buf)
+
+
 def _worker_run(args):
-    start, table, pos, dif, spe, meas = args
+    start, end, table, pos, dif, spe_ref, meas = args
     ctx = replace(_WORKER_CTX, table=table)
+    spe = _shared_view(spe_ref)[start:end]
     return start, fit_chunk(ctx, pos, dif, spe, meas)
 
 
@@ -479,49 +499,69 @@ def _digest(a) -> str:
     return "-" if a is None else hashlib.sha1(np.ascontiguousarray(a).tobytes()).hexdigest()
 
 
-def _pool_for(workers: int, ctx: FitContext):
-    """A process pool for ``ctx`` (without its interpolation table, which travels with each task).
-
-    The pool is kept for later calls with the same rig, configuration, patterns
-    and LED colours (spawning costs ~1 s); :func:`shutdown_pool` ends it, and it
-    ends with this process.
-    """
-    global _POOL, _POOL_KEY
+def _spawn_pool(workers: int, static: FitContext):
     import multiprocessing as mp
 
+    with _ENV_LOCK:  # the children read the thread counts from the environment at start
+        saved = {k: os.environ.get(k) for k in _THREAD_ENV}
+        try:
+            for k in _THREAD_ENV:
+                os.environ[k] = "1"
+            return mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(static,))
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+
+def _pool_for(workers: int, ctx: FitContext):
+    """``(pool, shared)``: a process pool for ``ctx`` (its interpolation table travels with each task).
+
+    The shared pool is kept for later calls with the same rig, configuration,
+    patterns and LED colours (spawning costs ~1 s); :func:`shutdown_pool` ends it,
+    and it ends with this process.  A call from another thread while the shared
+    pool is busy with other settings gets a private pool (``shared`` False), which
+    the caller ends.
+    """
+    global _POOL, _POOL_KEY, _POOL_USERS
+
     key = (workers, _rig_key(ctx.rig), ctx.config, _digest(ctx.patterns), _digest(ctx.led_intensity_rgb))
+    static = replace(ctx, table=None)
     with _POOL_LOCK:
         if _POOL is not None and _POOL_KEY == key:
-            return _POOL
+            _POOL_USERS += 1
+            return _POOL, True
+        if _POOL is not None and _POOL_USERS > 0:
+            return _spawn_pool(workers, static), False
         if _POOL is not None:
             _POOL.terminate()
             _POOL.join()
-            _POOL = None
-        static = replace(ctx, table=None)
-        with _ENV_LOCK:  # the children read the thread counts from the environment at start
-            saved = {k: os.environ.get(k) for k in _THREAD_ENV}
-            try:
-                for k in _THREAD_ENV:
-                    os.environ[k] = "1"
-                _POOL = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(static,))
-            finally:
-                for k, v in saved.items():
-                    if v is None:
-                        os.environ.pop(k, None)
-                    else:
-                        os.environ[k] = v
-        _POOL_KEY = key
-        return _POOL
+        _POOL, _POOL_KEY, _POOL_USERS = _spawn_pool(workers, static), key, 1
+        return _POOL, True
+
+
+def _release_pool(pool, shared: bool, failed: bool) -> None:
+    global _POOL_USERS
+    if not shared:
+        pool.terminate()
+        pool.join()
+        return
+    with _POOL_LOCK:
+        _POOL_USERS -= 1
+    if failed:
+        shutdown_pool()  # a failed or interrupted call leaves no busy workers behind
 
 
 def shutdown_pool() -> None:
     """End the worker processes kept by ``fit_lumitexels(..., workers > 1)`` (if any)."""
-    global _POOL, _POOL_KEY
+    global _POOL, _POOL_KEY, _POOL_USERS
     with _POOL_LOCK:
         if _POOL is not None:
             _POOL.terminate()
             _POOL.join()
-        _POOL, _POOL_KEY = None, None
+        _POOL, _POOL_KEY, _POOL_USERS = None, None, 0
 
 
 atexit.register(shutdown_pool)
@@ -599,13 +639,6 @@ def fit_lumitexels(
     ctx = FitContext.build(rig, cfg, positions_mm, patterns, led_intensity_rgb)
     res = _empty_result(N)
     chunks = [(s, min(s + cfg.chunk, N)) for s in range(0, N, max(int(cfg.chunk), 1))]
-    item = lambda s, e: (
-        s,
-        positions_mm[s:e],
-        diffuse[s:e],
-        specular[s:e],
-        None if measurements_rgb is None else measurements_rgb[s:e],
-    )
 
     def store(start, part):
         n = part["ax"].shape[0]
@@ -616,15 +649,29 @@ def fit_lumitexels(
 
     if workers <= 1 or len(chunks) <= 1:
         for s, e in chunks:
-            store(s, fit_chunk(ctx, *item(s, e)[1:]))
+            meas = None if measurements_rgb is None else measurements_rgb[s:e]
+            store(s, fit_chunk(ctx, positions_mm[s:e], diffuse[s:e], specular[s:e], meas))
     else:
-        pool = _pool_for(int(workers), ctx)
-        tasks = ((s, ctx.table) + item(s, e)[1:] for s, e in chunks)
+        from multiprocessing import shared_memory
+
+        pool, shared = _pool_for(int(workers), ctx)
+        # the specular lumitexels (most of the data) go through shared memory, not pickles
+        spe = np.asarray(specular, np.float32)
+        shm = shared_memory.SharedMemory(create=True, size=max(spe.nbytes, 1))
+        failed = True
         try:
+            np.ndarray(spe.shape, np.float32, buffer=shm.buf)[...] = spe
+            ref = (shm.name, spe.shape, np.float32)
+            tasks = (
+                (s, e, ctx.table, positions_mm[s:e], diffuse[s:e], ref, None if measurements_rgb is None else measurements_rgb[s:e])
+                for s, e in chunks
+            )
             for start, part in pool.imap_unordered(_worker_run, tasks):
                 store(start, part)
-        except BaseException:
-            shutdown_pool()  # a failed or interrupted call leaves no busy workers behind
-            raise
+            failed = False
+        finally:
+            _release_pool(pool, shared, failed)
+            shm.close()
+            shm.unlink()
     out = {k: (v.astype(np.float32) if k in _FLOAT_FIELDS else v) for k, v in res.items()}
     return FitResult(**out)

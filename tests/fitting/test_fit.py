@@ -243,3 +243,25 @@ def test_bad_input_is_an_input_error(rig32):
         fit_lumitexels(rig32, np.zeros((2, 3)), np.full((2, G), np.nan), np.zeros((2, L)))
     with pytest.raises(InputError, match="measurements_rgb"):
         fit_lumitexels(rig32, np.zeros((2, 3)), np.zeros((2, G)), np.zeros((2, L)), np.zeros((2, 5, 3)), np.zeros((4, L)))
+
+
+def test_concurrent_calls_from_threads(rig32, rig64, truth):
+    """One call per thread (the library API's promise): the same results as one after another."""
+    import threading
+
+    sub = {k: v[:64] for k, v in truth.items()}
+    dg, sp = render(rig64, sub, noise=NOISE, seed=69)
+    expect = fit_lumitexels(rig32, sub["pos"], dg, sp)
+    out = [None] * 3
+
+    def run(i):
+        out[i] = fit_lumitexels(rig32, sub["pos"], dg, sp, workers=2 if i == 2 else 1)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for r in out:
+        np.testing.assert_array_equal(r.normal, expect.normal)
+        np.testing.assert_array_equal(r.ax, expect.ax)

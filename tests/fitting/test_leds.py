@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from svbrdf_tool.fitting.select import LedTables, lit_leds, select_leds
+from svbrdf_tool.fitting.leds import LedTables, lit_leds, select_leds
 from svbrdf_tool.fitting.synthetic import random_texels, render
 
 
