@@ -55,7 +55,7 @@ from .leds import LedTables, Selection, lit_leds, select_leds
 NO_DIFFUSE = 1  #: no usable diffuse signal: rho_d = 0, normal from the specular lobe
 NO_SPECULAR = 2  #: no specular signal: rho_s = 0, ax = ay = ALPHA_MAX, normal from the diffuse fit
 INIT_FALLBACK = 4  #: the closed-form initialisation was rejected; LM started from the trial frame
-NOT_CONVERGED = 8  #: the fine LM stage hit its iteration limit
+NOT_CONVERGED = 8  #: the last LM stage stopped while its steps still lowered the cost by > 0.1 %
 NO_SIGNAL = 16  #: neither lumitexel carries a signal (or the camera is below the surface)
 
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")

@@ -175,7 +175,7 @@ class LMReport:
     converged: np.ndarray
 
 
-def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
+def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol, settle):
     N = state.la.shape[0]
     state = state.copy()
     r, pieces = _residuals(data, state)
@@ -183,6 +183,7 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
     lam = np.full(N, lam0)
     iters = np.zeros(N, np.int32)
     converged = np.zeros(N, bool)
+    last_gain = np.full(N, np.inf)  # relative cost decrease of the last step (0 if rejected)
     active = np.arange(N)
     J = _jacobian(data, state, pieces)
     r_act = r
@@ -212,6 +213,8 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
         data_cost[acc] = np.sum(np.square(r_new[ok, :K], dtype=np.float64), axis=1)
         lam[acc] = np.maximum(lam[acc] / 3.0, 1e-9)
         lam[active[~ok]] *= 10.0
+        last_gain[active] = 0.0
+        last_gain[acc] = gain / np.maximum(c_new[ok], 1e-300)
         done = np.zeros(active.size, bool)
         done[ok] = gain <= ftol * c_new[ok] + 1e-14
         done |= lam[active] > 1e8
@@ -230,7 +233,7 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol):
             r_act[sel] = r_new[where]
         active = active[keep]
     state.frame = _reorthonormalise(state.frame)
-    return state, cost, data_cost, iters, converged
+    return state, cost, data_cost, iters, converged | (last_gain <= settle)
 
 
 def levenberg_marquardt(
@@ -239,6 +242,7 @@ def levenberg_marquardt(
     max_iter: int,
     lam0: float = 1e-3,
     ftol: float = 1e-6,
+    settle: float = 1e-3,
     block: int | None = None,
 ) -> tuple[LobeState, LMReport]:
     """Minimise the residuals of :func:`_residuals` for all texels at once.
@@ -250,8 +254,10 @@ def levenberg_marquardt(
     max_iter : iterations (each one solve and one forward pass; accepted steps add
         the Jacobian at the new point)
     lam0 : initial damping
-    ftol : a texel converges when an accepted step lowers its cost by less than
+    ftol : a texel stops when an accepted step lowers its cost by less than
         ``ftol * cost + 1e-14``, or when its damping exceeds 1e8
+    settle : at the iteration limit a texel still counts as converged when its last
+        step lowered the cost by less than this fraction (or was rejected)
     block : texels per block (independent problems; the size only sets cache use and
         memory); default ``65536 / K`` within [4, 256]
 
@@ -269,7 +275,7 @@ def levenberg_marquardt(
     conv = np.zeros(N, bool)
     for s in range(0, N, block):
         idx = np.arange(s, min(s + block, N))
-        st, c, dc, it, cv = _lm_block(data.take(idx) if block < N else data, state.take(idx), max_iter, lam0, ftol)
+        st, c, dc, it, cv = _lm_block(data.take(idx) if block < N else data, state.take(idx), max_iter, lam0, ftol, settle)
         out.put(idx, st)
         cost[idx], data_cost[idx], iters[idx], conv[idx] = c, dc, it, cv
     return out, LMReport(cost=cost, data_cost=data_cost, iterations=iters, converged=conv)
