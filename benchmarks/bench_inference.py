@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import gc
 import json
 import os
 import platform
@@ -133,6 +134,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--model", type=Path, default=ROOT / "models" / "default")
     ap.add_argument("--no-torch", action="store_true")
+    ap.add_argument("--no-arena", action="store_true", help="sessions without ONNX Runtime's CPU memory arena")
     ap.add_argument("--subset", type=int, nargs="*", default=[768, 3072], help="specular_leds sizes M to time")
     ap.add_argument("--ranks", type=int, nargs="*", default=[128, 256],
                     help="truncated-SVD ranks of the last layer's specular part to time and check")
@@ -158,24 +160,32 @@ def main(argv=None):
         truth = (probe_m[:512], probe_d[:512], probe_s[:512])
     else:
         m = bench_inputs(w, args.rows, rng)
-    factory = lambda data: ort.InferenceSession(data, session_options(args.threads), providers=["CPUExecutionProvider"])
+    factory = lambda data: ort.InferenceSession(data, session_options(args.threads, arena=not args.no_arena),
+                                                providers=["CPUExecutionProvider"])
     single_bytes = build_model(w).SerializeToString()
     single = factory(single_bytes)
-    host = HostSideRouting(w, factory)
-    allx = factory(build_all_experts_model(w).SerializeToString())
     flops = flop_counts(w)
     L = w["n_leds"]
     print(f"model: {source}; n = {w['n_experts']}, K = {w['n_patterns']}, L = {L}, "
           f"latent {[W.shape[1] for W, _ in w['latent']]}")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cpus, load avg {os.getloadavg()[0]:.2f}; onnxruntime "
-          f"{ort.__version__}, {args.threads} intra-op threads; {args.rows} rows in chunks of {args.chunk}")
-    e = single.run(["expert"], {"measurements": m[:20000]})[0]
-    print("experts of the first 20k rows:", np.bincount(e, minlength=w["n_experts"]).tolist())
+          f"{ort.__version__}, {args.threads} intra-op threads; {args.rows} rows in chunks of {args.chunk}"
+          f"{'' if not args.no_arena else ', no memory arena'}")
+    e = np.concatenate([single.run(["expert"], {"measurements": m[s:s + args.chunk]})[0]
+                        for s in range(0, min(len(m), 20000), args.chunk)])
+    print(f"experts of the first {len(e)} rows:", np.bincount(e, minlength=w["n_experts"]).tolist(), flush=True)
 
+    # one variant alive at a time: each session's arena holds a few GB at 16k-row chunks
     res = {}
     res["single graph"] = time_variant(lambda x: single.run(None, {"measurements": x}), m, args.chunk, args.repeats)
+    host = HostSideRouting(w, factory)
     res["host-side routing"] = time_variant(lambda x: host.run(x), m, args.chunk, args.repeats)
+    del host
+    gc.collect()
+    allx = factory(build_all_experts_model(w).SerializeToString())
     res["all-experts graph"] = time_variant(lambda x: allx.run(None, {"measurements": x}), m, args.chunk, args.repeats)
+    del allx
+    gc.collect()
     if not args.no_torch:
         try:
             import torch
@@ -186,8 +196,11 @@ def main(argv=None):
             net = torch_model_from_weights(w)
             res["torch eager (all decoders)"] = time_variant(lambda x: net.predict(torch.from_numpy(x)), m,
                                                              args.chunk, args.repeats)
+            del net
+            gc.collect()
         except ImportError:
             print("torch not installed: torch eager skipped")
+    print({k: round(v) for k, v in res.items()}, flush=True)
     full = single.run(["specular"], {"measurements": m[:512]})[0]
     subset_err = {}
     for M in args.subset:
@@ -205,6 +218,7 @@ def main(argv=None):
         sess = factory(build_lowrank_model(w, r).SerializeToString())
         res[f"low-rank last layer, rank {r}"] = time_variant(lambda x: sess.run(None, {"measurements": x}), m,
                                                               args.chunk, args.repeats)
+        print(f"low-rank {r}: {res[f'low-rank last layer, rank {r}']:.0f} rows/s", flush=True)
         spec = sess.run(["specular"], {"measurements": probe})[0]
         ref = full_out[1]
         rel = np.abs(spec - ref).max(1) / np.maximum(np.abs(ref).max(1), 1e-30)
@@ -232,6 +246,8 @@ def main(argv=None):
     print(f"measured speed-up single / all-experts: {speedup:.3f} = {speedup / ratio:.0%} of the FLOP ratio "
           f"(target >= 80 %): {'PASS' if speedup >= 0.8 * ratio else 'FAIL'}")
     print(f"single graph / host-side routing: {vs_host:.3f} (target >= 0.9): {'PASS' if vs_host >= 0.9 else 'FAIL'}")
+    del single
+    gc.collect()
     shares, _ = profile_last_layer(single_bytes, m[:args.chunk], args.threads)
     last = shares.get("last_specular_gemm", 0) + shares.get("last_specular_expm1", 0) + shares.get("last_diffuse_gemm", 0)
     print(f"\ntime in the latent transform's last layer ({L}-wide specular part + diffuse): {last:.1%} of the run "

@@ -27,7 +27,7 @@ def available_providers() -> list[str]:
     return order + ["CPUExecutionProvider"]
 
 
-def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True):
+def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True, arena: bool = True):
     """The ``onnxruntime.SessionOptions`` used for every model package.
 
     Parameters
@@ -36,6 +36,9 @@ def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True):
         Intra-op threads (one matrix product spread over them).
     spinning : bool
         Let idle pool threads spin; set False when other processes share the cores.
+    arena : bool
+        ONNX Runtime's CPU memory arena: keeps the largest chunk's buffers between runs
+        (peak RSS ~5.2 GB at 16,384 rows of the default model, ~3.4 GB without it).
     """
     import onnxruntime as ort
 
@@ -46,6 +49,7 @@ def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True):
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.enable_cpu_mem_arena = bool(arena)
     so.log_severity_level = 3  # errors only: the `specular_leds` default initializer warns at every load
     so.add_session_config_entry("session.set_denormal_as_zero", "1")
     if not spinning:
