@@ -3,7 +3,11 @@
 Each scan ``SCAN`` gets ``OUT_ROOT/<name of SCAN>`` (a suffix ``-2``, ``-3`` ...
 where names repeat).  A scan whose output folder holds a complete
 ``report.json`` (every file it lists exists) is skipped; an interrupted one left
-no folder in place (outputs are written atomically) and is redone from scratch.
+no folder in place (outputs are written atomically; its hidden temp folder
+``.NAME.tmp-*`` is removed) and is redone from scratch, and so is one whose
+folder holds an incomplete or unreadable ``report.json``.  A folder at the
+output path that is not an svbrdf-tool output is never deleted: that scan
+fails with a one-line error.
 One failing scan is recorded with its one-line error and the others go on.
 The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json``.
 """
@@ -11,6 +15,7 @@ The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json``
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -34,16 +39,25 @@ class BatchItem:
 
 
 def is_complete(out_dir: Path) -> bool:
-    """True when ``out_dir/report.json`` parses and every output it lists exists."""
-    report = Path(out_dir) / "report.json"
+    """True when ``out_dir/report.json`` parses and every output it lists is a file inside ``out_dir``."""
+    out_dir = Path(out_dir)
     try:
-        doc = json.loads(report.read_text())
+        doc = json.loads((out_dir / "report.json").read_text())
     except (OSError, ValueError):
         return False
-    outputs = doc.get("outputs") if isinstance(doc, dict) else None
-    if doc.get("format") != "svbrdf-tool/report" or not isinstance(outputs, list):
+    if not isinstance(doc, dict) or doc.get("format") != "svbrdf-tool/report":
         return False
-    return all((Path(out_dir) / p).is_file() for p in outputs)
+    outputs = doc.get("outputs")
+    if not isinstance(outputs, list) or "report.json" not in outputs:
+        return False
+    root = os.path.realpath(out_dir)
+    for rel in outputs:
+        if not isinstance(rel, str) or not rel or "\x00" in rel:
+            return False
+        real = os.path.realpath(os.path.join(root, rel))
+        if os.path.commonpath([root, real]) != root or not os.path.isfile(real):
+            return False
+    return True
 
 
 def output_names(scans) -> list[str]:
@@ -118,8 +132,9 @@ def batch(
         if is_complete(Path(o)):
             items[i] = BatchItem(s, o, "skipped")
         else:
-            if Path(o).exists():  # an incomplete folder of ours: redo from scratch
-                shutil.rmtree(o, ignore_errors=True)
+            # redone from scratch; an incomplete earlier output of ours (it holds a report.json)
+            # is replaced atomically once the new one is complete, and any other folder at that
+            # path (not ours: a scan, user data) is refused by atomic_output_dir, never deleted
             todo.append(i)
     kwargs = dict(reconstruct_kwargs, model=model, progress=progress and jobs == 1)
     if executor == "ray":

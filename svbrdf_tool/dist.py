@@ -18,10 +18,11 @@ cluster has GPUs, actors ask for one GPU each and ONNX Runtime uses CUDA.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, SvbrdfError
 
 
 def _ray():
@@ -61,9 +62,25 @@ def _actor_class(ray):
     return ChunkActor
 
 
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return text[-1].strip() if text else type(e).__name__
+
+
 def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, actors=None, threads=1):
-    """Process ``chunks`` (an iterable of ``(gray, positions_mm, rgb)``) on Ray actors; yields results in order."""
+    """Process ``chunks`` (an iterable of ``(gray, positions_mm, rgb)``) on Ray actors; yields results in order.
+
+    ``model_dir`` is sent as an absolute path: on a cluster it must name the same
+    folder on every node (shared storage).  An exception raised on an actor (an
+    :class:`SvbrdfError` for bad input) is re-raised here as itself, not wrapped in
+    Ray's remote traceback; an actor that dies (its node lost, killed for memory, a
+    model that does not load there) is an :class:`SvbrdfError` naming the Ray error
+    in one line.
+    """
     ray = init_ray(address)
+    from ray.exceptions import RayActorError, RayTaskError
+
+    model_dir = Path(model_dir).absolute()
     resources = ray.cluster_resources()
     gpus = int(resources.get("GPU", 0))
     n = actors or max(1, int(resources.get("CPU", 1)) // max(threads, 1))
@@ -76,6 +93,13 @@ def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, act
 
     try:
         yield from ActorPool(pool).map(lambda a, c: a.process.remote(*c), chunks)
+    except RayTaskError as e:
+        cause = getattr(e, "cause", None)
+        if isinstance(cause, BaseException):  # the actor's own exception, as the local executor raises it
+            raise cause from None
+        raise
+    except RayActorError as e:
+        raise SvbrdfError(f"a Ray actor died: {_one_line(e)}") from None
     finally:
         for a in pool:
             ray.kill(a)

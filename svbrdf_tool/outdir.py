@@ -1,7 +1,8 @@
 """Atomic output folders: build in a hidden temp folder beside the target, then rename.
 
 A failed or interrupted run leaves nothing half-written in place, and an earlier
-output at the same path stays untouched until the new one is complete.
+output at the same path stays untouched until the new one is complete (if the
+final swap itself fails, the earlier output is moved back).
 """
 
 from __future__ import annotations
@@ -46,23 +47,24 @@ def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", ov
         tmp.mkdir()
     except OSError as e:
         raise OutputError(f"cannot write here ({e.strerror})", target.parent) from None
+    old = None
     try:
         yield tmp
-        old = None
         if target.exists():
             old = target.parent / f".{target.name}.old-{uuid.uuid4().hex[:8]}"
             os.rename(target, old)
         os.rename(tmp, target)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except OSError as e:
+    except BaseException as e:
+        if old is not None and old.exists() and not target.exists():
+            os.rename(old, target)  # the swap failed half-way: put the earlier output back
         shutil.rmtree(tmp, ignore_errors=True)
+        if not isinstance(e, OSError):
+            raise
         if e.errno == errno.ENOSPC:
             raise OutputError("no space left on device; nothing was written", target) from None
         raise OutputError(f"cannot write output ({e.strerror or e})", getattr(e, "filename", None) or target) from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def write_json(path: str | os.PathLike, doc) -> None:

@@ -45,7 +45,7 @@ class ReconstructConfig:
     resolution: int = 1024
     """Texture resolution R (texels per side)."""
     chunk: int = 16384
-    """Texels per inference/fitting chunk; bounds memory."""
+    """Texels per inference/fitting chunk (a multiple of :data:`CHUNK_QUANTUM`); bounds memory."""
     workers: int = 2
     """Fitting processes (one thread each)."""
     threads: int = 2
@@ -58,6 +58,41 @@ class Timer:
 
     def add(self, name: str, seconds: float) -> None:
         self.stages[name] = round(self.stages.get(name, 0.0) + seconds, 4)
+
+
+CHUNK_QUANTUM = 256
+"""Chunks of texels start at multiples of this many valid texels (the fitting's own chunk,
+``FitConfig.chunk``, a multiple of its albedo block of 8).  BLAS and ONNX Runtime pick
+kernels by batch size, and a remainder block of a few rows can round differently in the
+last bit, which the fit can amplify; aligned chunks give every texel the same batches
+whatever ``chunk``, ``workers``, ``threads`` or the executor, so the maps are
+byte-identical (tests/production/test_determinism.py)."""
+
+
+def aligned_chunk(chunk: int) -> int:
+    """``chunk`` rounded down to a multiple of :data:`CHUNK_QUANTUM` (at least one quantum).
+
+    >>> aligned_chunk(16384), aligned_chunk(1000), aligned_chunk(7)
+    (16384, 768, 256)
+    """
+    return max(CHUNK_QUANTUM, int(chunk) // CHUNK_QUANTUM * CHUNK_QUANTUM)
+
+
+def _check_model_memory(net, device) -> None:
+    """Refuse a model whose expert count would need more memory than this machine has.
+
+    The gating pictures sum lumitexels per expert: ``n_experts x n_leds`` float64, kept
+    twice (the running sum and one chunk's); refused before anything is allocated.
+    """
+    from .capture.ingest import physical_memory_bytes
+
+    n_experts = int(net.card.get("n_experts", 1))
+    need = 2 * 8 * n_experts * int(device.n_leds)
+    have = physical_memory_bytes()
+    if have is not None and need > have // 2:
+        raise InputError(
+            f"n_experts {n_experts} x {device.n_leds} LEDs would need {need / 2**30:.1f} GiB for the per-expert "
+            f"lumitexel sums, more than half of this machine's {have / 2**30:.1f} GiB", Path(net.path) / "card.json")
 
 
 def _neutral_maps(R: int):
@@ -86,6 +121,10 @@ class ChunkProcessor:
         out = self.net.run(gray, positions_mm=positions_mm, chunk=max(len(gray), 1), progress=False)
         t1 = time.perf_counter()
         e = out["expert"].astype(np.int64)
+        if e.size and (e.min() < 0 or e.max() >= self.n_experts):  # a broken graph: refuse before bincount
+            bad = int(e.min()) if e.min() < 0 else int(e.max())
+            raise InputError(f"the model's expert output holds index {bad}, outside 0..{self.n_experts - 1} "
+                             f"(n_experts of its card.json)", getattr(self.net, "path", None))
         counts = np.bincount(e, minlength=self.n_experts)
         lum_sum = np.zeros((self.n_experts, out["specular"].shape[1]), np.float64)
         order = np.argsort(e, kind="stable")  # per-expert lumitexel sums for the gating picture
@@ -136,7 +175,9 @@ def reconstruct(
     patterns : path or None
         A patterns ``.npy`` whose hash must match the scan's and the model's.
     chunk, workers, threads : int
-        Texels per chunk, fitting processes, inference threads.
+        Texels per chunk (rounded down to a multiple of :data:`CHUNK_QUANTUM`, at
+        least one), fitting processes, inference threads.  The maps do not depend
+        on any of them, nor on ``executor`` (byte-identical).
     executor : "local" or "ray"
         ``ray`` processes the chunks on Ray actors (:mod:`svbrdf_tool.dist`),
         connecting to ``address`` or starting a local instance.
@@ -146,7 +187,7 @@ def reconstruct(
     SVBRDF
         Maps at ``resolution``; ``expert``/``gate`` set; ``meta`` holds a report.
     """
-    from .capture import ingest
+    from .capture import ingest, load_scan
     from .inference import load_model
     from .physics import Rig
 
@@ -154,7 +195,8 @@ def reconstruct(
         raise InputError(f"resolution must be an integer in [8, 8192], got {resolution}")
     if chunk < 1 or workers < 1 or threads < 1:
         raise InputError("chunk, workers and threads must be >= 1")
-    cfg = ReconstructConfig(resolution=int(resolution), chunk=int(chunk), workers=int(workers), threads=int(threads))
+    cfg = ReconstructConfig(resolution=int(resolution), chunk=aligned_chunk(chunk), workers=int(workers),
+                            threads=int(threads))
     timer = Timer()
     t_all = time.perf_counter()
 
@@ -164,10 +206,12 @@ def reconstruct(
     timer.add("load_model", time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    meas = ingest(scan_dir, resolution=cfg.resolution, patterns=patterns, progress=progress)
+    scan = load_scan(scan_dir, patterns=patterns)  # headers only: cheap
+    net.check(scan.device, scan.patterns_sha256, source=Path(scan_dir))  # refuse a mismatch before reading pixels
+    _check_model_memory(net, scan.device)
+    meas = ingest(scan, resolution=cfg.resolution, progress=progress)
     timer.add("ingest", time.perf_counter() - t0)
     device = meas.device
-    net.check(device, meas.patterns_sha256, source=Path(scan_dir))
 
     R = cfg.resolution
     mask = np.asarray(meas.mask, bool)

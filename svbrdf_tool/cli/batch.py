@@ -8,15 +8,16 @@ import click
 
 
 @click.command("batch")
-@click.argument("scans", nargs=-1, required=True, type=click.Path(file_okay=False))
-@click.option("-o", "--out", "out_root", required=True, type=click.Path(file_okay=False), help="Folder that receives one output folder per scan.")
-@click.option("--model", type=click.Path(file_okay=False), help="Model package folder (default: models/default).")
+# Paths are plain strings: the library checks them (a bad scan fails alone, in one line).
+@click.argument("scans", nargs=-1, required=True, type=click.Path(path_type=str))
+@click.option("-o", "--out", "out_root", required=True, type=click.Path(path_type=str), help="Folder that receives one output folder per scan.")
+@click.option("--model", type=click.Path(path_type=str), help="Model package folder (default: models/default).")
 @click.option("--jobs", default=1, show_default=True, type=click.IntRange(1, 256), help="Scans at once (local executor).")
 @click.option("--workers", default=None, type=click.IntRange(1, 256), help="Fitting processes per scan (default 2, or 1 with --jobs > 1).")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True)
 @click.option("--address", default=None, help="Ray cluster address (HOST:PORT); default: a local Ray instance.")
 @click.option("--resolution", default=1024, show_default=True, type=click.IntRange(8, 8192))
-@click.option("--chunk", default=16384, show_default=True, type=click.IntRange(1))
+@click.option("--chunk", default=16384, show_default=True, type=click.IntRange(1), help="Texels per chunk (rounded down to a multiple of 256).")
 @click.option("--json", "json_out", is_flag=True, help="Print the summary as JSON instead of a table.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def command(scans, out_root, model, jobs, workers, executor, address, resolution, chunk, json_out, quiet):

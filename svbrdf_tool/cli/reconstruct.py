@@ -6,18 +6,23 @@ import click
 
 
 @click.command("reconstruct")
-@click.argument("scan_dir", type=click.Path(file_okay=False, path_type=str))
-@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder (replaced atomically).")
-@click.option("--patterns", type=click.Path(dir_okay=False), help="Patterns .npy; its hash must match the scan and the model.")
-@click.option("--model", type=click.Path(file_okay=False), help="Model package folder (default: models/default or $SVBRDF_TOOL_MODEL).")
+# Paths are plain strings: the library checks them and names the file in one line.
+@click.argument("scan_dir", type=click.Path(path_type=str))
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(path_type=str), help="Output folder (replaced atomically).")
+@click.option("--patterns", type=click.Path(path_type=str), help="Patterns .npy; its hash must match the scan and the model.")
+@click.option("--model", type=click.Path(path_type=str), help="Model package folder (default: models/default or $SVBRDF_TOOL_MODEL).")
 @click.option("--resolution", default=1024, show_default=True, type=click.IntRange(8, 8192), help="Texels per side.")
-@click.option("--chunk", default=16384, show_default=True, type=click.IntRange(1), help="Texels per chunk (bounds memory).")
+@click.option("--chunk", default=16384, show_default=True, type=click.IntRange(1), help="Texels per chunk (bounds memory; rounded down to a multiple of 256).")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(1, 256), help="Fitting processes.")
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1, 256), help="Inference threads.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="ray: chunks of texels on Ray actors (the dist extra).")
+@click.option("--address", default=None, help="Ray cluster address (HOST:PORT); default: a local Ray instance.")
 @click.option("--no-materials", is_flag=True, help="Skip the glTF/USD materials.")
 @click.option("--overwrite", is_flag=True, help="Replace OUT even if it is not an earlier svbrdf-tool output.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
-def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, threads, no_materials, overwrite, quiet):
+def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, threads, executor, address, no_materials,
+            overwrite, quiet):
     """Reconstruct the anisotropic GGX SVBRDF of SCAN_DIR into OUT.
 
     Ingests the HDR capture stack, runs the gated network in chunks, fits GGX per
@@ -29,5 +34,6 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
     out = reconstruct_to_folder(
         scan_dir, out_dir, model=model, materials=not no_materials, overwrite=overwrite,
         resolution=resolution, patterns=patterns, chunk=chunk, workers=workers, threads=threads, progress=not quiet,
+        executor=executor, address=address,
     )
     click.echo(f"wrote {out}")

@@ -13,6 +13,7 @@ import functools
 import hashlib
 import json
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -212,11 +213,42 @@ def _hash_parts(tag: bytes, parts: dict) -> str:
     return h.hexdigest()
 
 
+def _inside(base_dir: Path, rel: str, field_name: str, path) -> Path:
+    """``base_dir / rel``, refused when it leaves ``base_dir`` (absolute, ``..``, a symlink out)."""
+    if "\x00" in rel or os.path.isabs(rel) or rel.startswith(("/", "\\")) or ".." in rel.replace("\\", "/").split("/"):
+        raise InputError(f"{field_name}: path '{rel}' must stay inside the device file's folder", path)
+    root = os.path.realpath(base_dir)
+    target = os.path.realpath(os.path.join(root, rel))
+    if os.path.commonpath([root, target]) != root:
+        raise InputError(f"{field_name}: path '{rel}' resolves to {target}, outside the device file's folder", path)
+    return Path(target)
+
+
+def _npz_member(npz, key: str, npz_path, shape_tail, n):
+    """Read ``key`` of an .npz after checking its header's shape (a huge header is refused before allocating)."""
+    try:
+        with npz.zip.open(key + ".npy") as f:
+            version = np.lib.format.read_magic(f)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, _ = read(f)
+    except Exception as e:
+        raise InputError(f"leds.{key}: cannot read array header ({type(e).__name__}: {e})", npz_path) from None
+    want_n = n if n is not None else MAX_LEDS
+    if len(shape) != 1 + len(shape_tail) or tuple(shape[1:]) != tuple(shape_tail) or not (
+            0 < shape[0] <= want_n if n is None else shape[0] == n):
+        want = (n if n is not None else f"1..{MAX_LEDS}",) + tuple(shape_tail)
+        raise InputError(f"leds.{key} has shape {tuple(shape)}, expected {want}", npz_path)
+    try:
+        return npz[key]
+    except Exception as e:
+        raise InputError(f"leds.{key}: cannot read array ({type(e).__name__}: {e})", npz_path) from None
+
+
 def _array(doc_leds: dict, npz, key: str, path, shape_tail, dtype, default=None, n=None):
     if key in doc_leds:
         a = np.asarray(doc_leds[key], dtype=dtype)
     elif npz is not None and key in npz.files:
-        a = np.asarray(npz[key], dtype=dtype)
+        a = np.asarray(_npz_member(npz, key, getattr(npz, "_svbrdf_path", path), shape_tail, n), dtype=dtype)
     elif default is not None:
         return default
     else:
@@ -236,13 +268,16 @@ def device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Devi
     leds = doc["leds"]
     npz = None
     if "arrays" in leds:
-        npz_path = base_dir / leds["arrays"]
+        npz_path = _inside(base_dir, leds["arrays"], "leds.arrays", path)
         if leds.get("count", 0) > MAX_LEDS:
             raise InputError(f"leds.count {leds['count']} exceeds the limit of {MAX_LEDS}", path)
         try:
             npz = np.load(npz_path, allow_pickle=False)
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
             raise InputError(f"cannot read LED arrays ({e})", npz_path) from None
+        if not hasattr(npz, "files"):  # a plain .npy, not an archive
+            raise InputError("leds.arrays must name an .npz archive", npz_path)
+        npz._svbrdf_path = npz_path  # named in errors about its members (see _array)
     pos = _array(leds, npz, "positions_mm", path, (3,), np.float64)
     n = pos.shape[0]
     if n == 0 or n > MAX_LEDS:
@@ -291,7 +326,7 @@ def device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Devi
     if "flat_field" in rad:
         from ..io.images import read_image
 
-        flat = read_image(base_dir / rad["flat_field"], channels=3)
+        flat = read_image(_inside(base_dir, rad["flat_field"], "radiometry.flat_field", path), channels=3)
         if flat.shape[:2] != (camera.height, camera.width):
             raise InputError(
                 f"radiometry.flat_field is {flat.shape[1]}x{flat.shape[0]}, camera is {camera.width}x{camera.height}",
