@@ -103,6 +103,34 @@ def _neutral_maps(R: int):
     return n, t
 
 
+MAX_NORMAL_ANGLE_DEG = 80.0
+
+
+def limit_normals(normal, tangent, max_angle_deg: float = MAX_NORMAL_ANGLE_DEG):
+    """Tilt normals more than ``max_angle_deg`` from +z back to that angle (same azimuth).
+
+    A near-planar sample seen from above has no texel facing away from the
+    camera side; such fits come from lumitexels without usable signal.  The
+    tangent is re-orthogonalised.  Returns ``(normal, tangent, count)``.
+    """
+    n = np.asarray(normal, np.float32).copy()
+    t = np.asarray(tangent, np.float32).copy()
+    cz = np.cos(np.radians(max_angle_deg))
+    bad = n[:, 2] < cz
+    if bad.any():
+        xy = n[bad, :2]
+        r = np.linalg.norm(xy, axis=1, keepdims=True)
+        xy = np.where(r > 1e-6, xy / np.maximum(r, 1e-12), np.array([1.0, 0.0], np.float32))
+        sz = np.sqrt(1 - cz * cz)
+        n[bad] = np.concatenate([xy * sz, np.full((bad.sum(), 1), cz, np.float32)], axis=1)
+        tb = t[bad] - np.sum(t[bad] * n[bad], axis=1, keepdims=True) * n[bad]
+        norm = np.linalg.norm(tb, axis=1, keepdims=True)
+        fallback = np.cross(n[bad], np.array([0.0, 1.0, 0.0], np.float32))
+        tb = np.where(norm > 1e-6, tb / np.maximum(norm, 1e-12), fallback / np.linalg.norm(fallback, axis=1, keepdims=True))
+        t[bad] = tb
+    return n, t, int(bad.sum())
+
+
 class ChunkProcessor:
     """Inference + GGX fit of one chunk of texels; the unit of work of every executor.
 
@@ -136,8 +164,11 @@ class ChunkProcessor:
         fit = fit_lumitexels(self.rig, positions_mm, out["diffuse"], out["specular"], rgb, self.patterns, workers=self.workers)
         t2 = time.perf_counter()
         cost = getattr(fit, "cost", None)
+        normal, tangent, n_clamped = limit_normals(fit.normal, fit.tangent)
+        status = getattr(fit, "status", None)
         return {
-            "normal": fit.normal, "tangent": fit.tangent,
+            "normal": normal, "tangent": tangent, "normals_clamped": n_clamped,
+            "status_counts": np.bincount(status, minlength=32)[:32] if status is not None else np.zeros(32, np.int64),
             "roughness": np.stack([fit.ax, fit.ay], -1),
             "rho_d": fit.rho_d_rgb, "rho_s": fit.rho_s_rgb,
             "expert": e.astype(np.int32), "gate": out["gate"],
@@ -237,6 +268,8 @@ def reconstruct(
     cost = np.zeros(R * R, np.float32)
     lum_sum = np.zeros((n_experts, device.n_leds), np.float64)
     counts = np.zeros(n_experts, np.int64)
+    status_counts = np.zeros(32, np.int64)
+    normals_clamped = 0
 
     from .progress import Progress
 
@@ -267,6 +300,8 @@ def reconstruct(
             cost[idx] = res["cost"]
             counts += res["counts"]
             lum_sum += res["lum_sum"]
+            status_counts += res["status_counts"]
+            normals_clamped += res["normals_clamped"]
             bar.update(idx.size)
 
     shape3 = (R, R, 3)
@@ -306,14 +341,30 @@ def reconstruct(
             "diffuse_albedo_mean": rho_d[valid].mean(0).round(5).tolist(),
             "specular_albedo_mean": rho_s[valid].mean(0).round(5).tolist(),
             "fit_cost_median": float(np.median(cost[valid])),
+            "fit_status": _status_summary(status_counts),
+            "normals_clamped": int(normals_clamped),
         },
-        "warnings": list(getattr(meas, "warnings", [])),
+        "warnings": list(getattr(meas, "warnings", []))
+        + ([f"{normals_clamped} fitted normals were more than {MAX_NORMAL_ANGLE_DEG:g} degrees from +z and were "
+            f"limited to it"] if normals_clamped else []),
         "machine": {"python": platform.python_version(), "cpu_count": os.cpu_count()},
     }
     svbrdf.meta = {"report": report}
     if _collect is not None:
         _collect.update(device=device, lum_sum=lum_sum, counts=counts, n_experts=n_experts)
     return svbrdf
+
+
+def _status_summary(status_counts) -> dict:
+    """Texels per fit status flag (svbrdf_tool.fitting: NO_DIFFUSE, NO_SPECULAR, ...)."""
+    from . import fitting
+
+    out = {}
+    for name in ("NO_DIFFUSE", "NO_SPECULAR", "INIT_FALLBACK", "NOT_CONVERGED", "NO_SIGNAL"):
+        bit = getattr(fitting.fit, name, None)
+        if bit is not None:
+            out[name.lower()] = int(sum(c for v, c in enumerate(status_counts) if v & bit))
+    return out
 
 
 def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True, overwrite: bool = False, **kwargs) -> Path:

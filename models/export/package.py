@@ -128,7 +128,7 @@ def build_card(w: dict, *, name: str, device: dict, patterns_sha: str, seed: int
         "use_position": w["use_position"],
         "seed": int(seed),
         "parameters": int(n_params),
-        "device": {k: device[k] for k in ("name", "fingerprint") if k in device},
+        "device": {k: device[k] for k in ("name", "fingerprint", "lighting_fingerprint") if k in device},
         "patterns": {"file": "patterns.npy", "sha256": patterns_sha, "count": w["n_patterns"]},
         "training": training,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -292,6 +292,10 @@ def export_run(run_dir, out_dir, name: str | None = None, overwrite: bool = Fals
     device = run_card.get("device") or model_meta.get("device")
     if not isinstance(device, dict) or "fingerprint" not in device:
         raise InputError("training card has no device fingerprint", card_path)
+    device = dict(device)
+    preset = _builtin_device(device)
+    if preset is not None and "lighting_fingerprint" not in device:
+        device["lighting_fingerprint"] = preset.lighting_fingerprint
     seed = run_card.get("seed", model_meta.get("seed"))
     if not isinstance(seed, int):
         raise InputError("training card has no integer seed", card_path)
@@ -301,17 +305,24 @@ def export_run(run_dir, out_dir, name: str | None = None, overwrite: bool = Fals
                          probe=_device_probe(device, patterns))
 
 
-def _device_probe(device: dict, patterns, n: int = 512):
-    """Simulated measurements on the run's device when it is a built-in preset with that fingerprint, else None."""
+def _builtin_device(device: dict):
+    """The built-in preset named in ``device`` if its fingerprint matches, else None."""
     from ..device import load_device
     from ..errors import SvbrdfError
-    from .probe import simulated_measurements
 
     try:
         dev = load_device(f"builtin:{device.get('name')}")
     except SvbrdfError:
         return None
-    if dev.fingerprint != device["fingerprint"]:
+    return dev if dev.fingerprint == device["fingerprint"] else None
+
+
+def _device_probe(device: dict, patterns, n: int = 512):
+    """Simulated measurements on the run's device when it is a built-in preset with that fingerprint, else None."""
+    from .probe import simulated_measurements
+
+    dev = _builtin_device(device)
+    if dev is None:
         return None
     return simulated_measurements(dev, patterns, n, np.random.default_rng(1))
 

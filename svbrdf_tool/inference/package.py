@@ -120,6 +120,11 @@ class ModelPackage:
     def check(self, device, patterns_sha256: str | None, source=None) -> None:
         """Refuse a device or patterns the model was not trained for.
 
+        The device must have the card's fingerprint, or, where the card records one,
+        its lighting fingerprint (:attr:`Device.lighting_fingerprint`: same LEDs,
+        camera centre and sample region; camera intrinsics may differ, since
+        ingestion maps any camera's photos to the same per-texel measurements).
+
         Parameters
         ----------
         device : Device or str
@@ -140,6 +145,9 @@ class ModelPackage:
         if not isinstance(fp, str):
             raise InputError(f"expected a Device or a fingerprint string, got {type(device).__name__}")
         want = self.device_fingerprint
+        lighting = self.card["device"].get("lighting_fingerprint")
+        if fp != want and lighting is not None and getattr(device, "lighting_fingerprint", None) == lighting:
+            fp = want  # another camera (intrinsics, resolution) at the trained pose and LEDs: the network applies
         if fp != want:
             want_name = self.card["device"].get("name")
             raise MismatchError(
