@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "simulate", "relight", "validate",
     "reconstruct",
     "batch",
+    "compare",
     "train", "evaluate",
     "export_gltf",
     "export_usd",

@@ -1,0 +1,95 @@
+"""Compare a reconstruction with ground truth maps (quality figures of docs/quality.md).
+
+Errors over the texels valid in both:
+
+- normal: angle between the unit normals, degrees;
+- tangent: angle between the tangent axes modulo 180 degrees (a tangent and its
+  negation describe the same anisotropic lobe), only where the ground truth is
+  anisotropic (``max(ax, ay) / min(ax, ay) >= 1.5``); an (ax, ay) pair fitted the
+  other way round (the tangent rotated by 90 degrees) is compared as such;
+- alpha: relative error of (ax, ay) after matching that axis order;
+- albedo: absolute error of rho_d (RGB) and relative error of rho_s (RGB, where
+  the ground truth rho_s > 0.05).
+
+When resolutions differ the ground truth is resampled to the reconstruction's
+grid by box averaging (an integer factor is required).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+from .svbrdf import SVBRDF
+
+ANISOTROPIC_RATIO = 1.5
+
+
+def _box(a: np.ndarray, f: int) -> np.ndarray:
+    R = a.shape[0] // f
+    return a.reshape(R, f, R, f, -1).mean(axis=(1, 3))
+
+
+def resample_to(gt: SVBRDF, resolution: int) -> SVBRDF:
+    """Ground truth box-averaged to ``resolution`` (normals and tangents renormalised)."""
+    R = gt.resolution
+    if R == resolution:
+        return gt
+    if R % resolution:
+        raise InputError(f"ground truth resolution {R} is not a multiple of {resolution}")
+    f = R // resolution
+    unit = lambda v: v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    n = unit(_box(gt.normal, f))
+    t = _box(gt.tangent * np.sign(gt.tangent[..., :1] + 1e-12), f)  # average axes, not signs
+    t = unit(t - np.sum(t * n, -1, keepdims=True) * n)
+    return SVBRDF(
+        diffuse_albedo=_box(gt.diffuse_albedo, f), specular_albedo=_box(gt.specular_albedo, f),
+        normal=n.astype(np.float32), tangent=t.astype(np.float32), roughness=_box(gt.roughness, f),
+        mask=_box(gt.mask[..., None].astype(np.float32), f)[..., 0] > 0.999, sample_size_mm=gt.sample_size_mm,
+    )
+
+
+def _angle_deg(a, b, axis_only=False):
+    c = np.sum(a * b, axis=-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-12)
+    if axis_only:
+        c = np.abs(c)
+    return np.degrees(np.arccos(np.clip(c, -1, 1)))
+
+
+def _stats(x) -> dict:
+    x = np.asarray(x, float)
+    if x.size == 0:
+        return {"median": None, "p90": None, "mean": None}
+    return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90)), "mean": float(np.mean(x))}
+
+
+def compare(recon: SVBRDF, gt: SVBRDF) -> dict:
+    """Error statistics of ``recon`` against ``gt`` (see the module docstring)."""
+    gt = resample_to(gt, recon.resolution)
+    m = recon.mask & gt.mask
+    if not m.any():
+        raise InputError("the reconstruction and the ground truth share no valid texel")
+    n_err = _angle_deg(recon.normal[m], gt.normal[m])
+    ra, rb = recon.roughness[m, 0], recon.roughness[m, 1]
+    ga, gb = gt.roughness[m, 0], gt.roughness[m, 1]
+    # the fitted tangent may name the other axis: compare tangent with tangent or with binormal
+    t_err = _angle_deg(recon.tangent[m], gt.tangent[m], axis_only=True)
+    swapped = t_err > 45
+    ra2 = np.where(swapped, rb, ra)
+    rb2 = np.where(swapped, ra, rb)
+    t_err = np.where(swapped, 90 - t_err, t_err)
+    aniso = np.maximum(ga, gb) / np.minimum(ga, gb) >= ANISOTROPIC_RATIO
+    alpha_rel = np.concatenate([np.abs(ra2 - ga) / ga, np.abs(rb2 - gb) / gb])
+    rd = np.abs(recon.diffuse_albedo[m] - gt.diffuse_albedo[m]).ravel()
+    gs = gt.specular_albedo[m]
+    sel = gs > 0.05
+    rs = (np.abs(recon.specular_albedo[m] - gs)[sel] / gs[sel]).ravel()
+    return {
+        "texels": int(m.sum()),
+        "normal_deg": _stats(n_err),
+        "tangent_deg_anisotropic": _stats(t_err[aniso]),
+        "anisotropic_texels": int(aniso.sum()),
+        "alpha_rel": _stats(alpha_rel),
+        "rho_d_abs": _stats(rd),
+        "rho_s_rel": _stats(rs),
+    }
