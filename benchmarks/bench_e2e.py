@@ -1,0 +1,57 @@
+"""End-to-end reconstruction time and peak memory at a given texture resolution.
+
+Runs ``svbrdf-tool reconstruct`` in a child process (so ``ru_maxrss`` is the
+reconstruction's own peak) on a scan and prints the stage timings of its
+report.json, the wall time and the peak RSS.
+
+    nice python benchmarks/bench_e2e.py [--scan examples/brushed/scan] [--resolution 1024]
+
+The bundled example has a 256 x 256 camera; at --resolution 1024 ingestion
+samples it bilinearly, so ingest is cheaper than with a 1024 x 1024 camera
+(benchmarks/bench_ingest.py measures that: ~5-16 s) while inference and fitting,
+which dominate, cost the same per texel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scan", default=str(ROOT / "examples" / "brushed" / "scan"))
+    ap.add_argument("--model", default=str(ROOT / "models" / "default"))
+    ap.add_argument("--resolution", type=int, default=1024)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--chunk", type=int, default=16384)
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "recon"
+        cmd = [sys.executable, "-m", "svbrdf_tool.cli", "reconstruct", args.scan, "-o", str(out), "--model", args.model,
+               "--resolution", str(args.resolution), "--workers", str(args.workers), "--chunk", str(args.chunk), "-q"]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True)
+        wall = time.perf_counter() - t0
+        peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        report = json.loads((out / "report.json").read_text())
+    print(f"resolution {args.resolution}^2 ({report['statistics']['valid_texels']} texels), workers {args.workers}, chunk {args.chunk}")
+    for k, v in report["timings_s"].items():
+        print(f"  {k:<16} {v:9.1f} s")
+    n = report["statistics"]["valid_texels"]
+    t = report["timings_s"]
+    print(f"  inference        {n / t['inference']:9.0f} texels/s")
+    print(f"  fitting          {n / t['fitting']:9.0f} texels/s")
+    print(f"wall {wall:.1f} s ({wall / 60:.1f} min), peak RSS of the largest process {peak_mb:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
