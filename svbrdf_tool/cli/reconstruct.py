@@ -36,4 +36,19 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
         resolution=resolution, patterns=patterns, chunk=chunk, workers=workers, threads=threads, progress=not quiet,
         executor=executor, address=address,
     )
-    click.echo(f"wrote {out}")
+    import json
+
+    report = json.loads((out / "report.json").read_text())
+    t = report["timings_s"]
+    st = report["statistics"]
+    click.echo(f"reconstructed {st['valid_texels']} texels in {t['total']:.1f} s "
+               f"(ingest {t.get('ingest', 0):.1f} s, inference {t.get('inference', 0):.1f} s, fitting {t.get('fitting', 0):.1f} s)")
+    for w in report.get("warnings", []):
+        click.echo(f"warning: {w}", err=True)
+    click.echo(f"wrote {out}/")
+    click.echo(f"  maps/        diffuse_albedo, specular_albedo, normal, tangent, roughness (EXR), mask, expert, gate")
+    click.echo(f"  previews/    PNG pictures of the maps")
+    click.echo(f"  viz/         experts.png, expert_lumitexels.png, gate_histogram.png, gating.json")
+    if "materials" in report:
+        click.echo(f"  materials    {', '.join(report['materials'])}")
+    click.echo(f"  report.json  inputs, model, timings, statistics, warnings")
