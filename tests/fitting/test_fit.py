@@ -5,7 +5,7 @@ Ground truth: :mod:`.synth` on lightstage-12288 (DESIGN.md ranges, normals withi
 on every LED of the specular lumitexel and every group of the diffuse one.
 Targets (issue 3): normal median <= 0.1 degree, alpha relative error median
 <= 2 %, tangent median <= 1 degree where ax/ay >= 1.5 (or ay/ax).  Measured here
-(N = 300, seed 51): normal ~0.015 deg, alphas ~0.2 %, tangent ~0.03 deg, rho_s ~0.2 %.
+(N = 300, seed 51): normal 0.016 deg, alphas 0.19 %, tangent 0.027 deg, rho_s 0.29 %.
 """
 
 from __future__ import annotations
