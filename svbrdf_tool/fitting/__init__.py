@@ -4,7 +4,11 @@ Entry point: :func:`fit_lumitexels` (see :mod:`.fit` for the method and the
 output conventions).  Parts: :mod:`.diffuse` (normal and gray rho_d),
 :mod:`.leds` (the LEDs of the lobe), :mod:`.init` (closed-form lobe),
 :mod:`.lm` (batched Levenberg-Marquardt), :mod:`.albedo` (RGB albedos),
-:mod:`.reference` (the per-texel L-BFGS-B fit of Kang et al., for comparison).
+:mod:`.reference` (the per-texel L-BFGS-B fit of Kang et al., for comparison),
+:mod:`.synthetic` (lumitexels of known parameters, for checks).  docs/fitting.md
+has the method, the conventions and the measured figures.
+
+Runtime code: numpy and scipy only (no torch).
 """
 
 from .albedo import box_lsq_2, rgb_albedo

@@ -5,12 +5,14 @@ Per texel (DESIGN.md sections 3 and 5; Ma et al. 2021, runtime section):
 1. normal and gray ``rho_d`` from the diffuse lumitexel (:mod:`.diffuse`: linear
    least squares on the fully lit LED groups, repeated as the horizon settles);
 2. the LEDs that carry the specular lobe (:mod:`.leds`: the peak's neighbours
-   plus a subsample of the LEDs above ``tau * max``), a coarse and a fine subset;
+   plus an information-weighted subsample of the LEDs above ``tau * max``), a
+   coarse and a fine subset;
 3. the lobe in closed form (:mod:`.init`: one weighted least-squares solve gives
    the normal, tangent, both alphas and ``rho_s``);
 4. Levenberg-Marquardt on the coarse subset, then on the fine one (:mod:`.lm`),
    with the diffuse normal as a Gaussian prior (its least-squares covariance,
    widened by ``prior_floor_deg`` for disagreement between the two lumitexels);
+   optionally (:meth:`FitConfig.accurate`) a last stage on every lit LED;
 5. the canonical frame (below), then RGB albedos against the measurements
    (:mod:`.albedo`) when they are given.
 
@@ -26,7 +28,9 @@ diffuse signal get the specular normal (starting from the half vector of the
 brightest LED and the camera) and ``rho_d = 0``.  ``status`` flags each case.
 
 Work is split into chunks of texels; with ``workers > 1`` the chunks go to a
-process pool (spawned processes, one BLAS/OpenMP thread each).
+process pool (spawned processes, one BLAS/OpenMP thread each; the specular
+lumitexels travel through shared memory).  Method, conventions and measured
+figures: docs/fitting.md.
 """
 
 from __future__ import annotations
@@ -48,8 +52,8 @@ from .albedo import rgb_albedo
 from .diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis
 from .forward import gathered_light_geometry, orthonormal_frame, specular_local, to_local
 from .init import ALPHA_START, closed_form_lobe
-from .lm import LobeData, LobeState, levenberg_marquardt
 from .leds import LedTables, Selection, lit_leds, select_leds
+from .lm import LobeData, LobeState, levenberg_marquardt
 
 # status bits (FitResult.status)
 NO_DIFFUSE = 1  #: no usable diffuse signal: rho_d = 0, normal from the specular lobe
