@@ -265,3 +265,19 @@ def test_concurrent_calls_from_threads(rig32, rig64, truth):
     for r in out:
         np.testing.assert_array_equal(r.normal, expect.normal)
         np.testing.assert_array_equal(r.ax, expect.ax)
+
+
+def test_small_device_and_empty_input():
+    """lightstage-mini (768 LEDs, 48 groups): same code, coarser lobe sampling; N = 0 is fine."""
+    from svbrdf_tool.device import load_device
+    from svbrdf_tool.physics import Rig
+
+    dev = load_device("builtin:lightstage-mini")
+    rig, rig64 = Rig.from_device(dev), Rig.from_device(dev, dtype=np.float64)
+    empty = fit_lumitexels(rig, np.zeros((0, 3)), np.zeros((0, rig.n_groups)), np.zeros((0, rig.n_leds)))
+    assert len(empty) == 0
+    p = random_texels(150, seed=72)
+    dg, sp = render(rig64, p, noise=NOISE, seed=73)
+    r = fit_lumitexels(rig, p["pos"], dg, sp)
+    e = errors(r, p)
+    assert np.median(e["normal"]) < 0.1 and np.median(e["alpha"]) < 0.02
