@@ -15,8 +15,10 @@ The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json``
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import shutil
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -76,6 +78,31 @@ def _clean_leftovers(out_root: Path) -> None:
     for p in out_root.glob(".*.tmp-*"):
         if p.is_dir():
             shutil.rmtree(p, ignore_errors=True)
+
+
+def _exit_on_sigterm(signum, frame):
+    raise SystemExit(128 + signum)  # unwinds: atomic output folders remove their temp folders
+
+
+def _worker_init() -> None:
+    """Batch worker processes leave Ctrl-C to the parent, which stops them with SIGTERM."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGTERM every worker, cancel what has not started, and wait until they have cleaned up."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    terminate = getattr(pool, "terminate_workers", None)  # public from Python 3.14
+    if terminate is not None:
+        terminate()
+    else:
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.join(timeout=30)
 
 
 def _run_one(scan: str, out: str, kwargs: dict) -> BatchItem:
@@ -141,12 +168,23 @@ def batch(
         kwargs.update(executor="ray", address=address)
     if jobs > 1 and executor == "local" and len(todo) > 1:
         kwargs.setdefault("workers", 1)
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
+        # spawn, not fork: this process may already hold ONNX Runtime / BLAS thread pools,
+        # and a forked child can deadlock on a lock one of their threads held
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_worker_init)
+        try:
             futures = {pool.submit(_run_one, scans[i], outs[i], kwargs): i for i in todo}
             for f in as_completed(futures):
                 i = futures[f]
-                items[i] = f.result()
+                try:
+                    items[i] = f.result()
+                except Exception as e:  # the worker process died (killed for memory, crashed)
+                    items[i] = BatchItem(scans[i], outs[i], "failed", 0.0, f"worker process failed: {type(e).__name__}: {e}")
                 log(_line(items[i]))
+        except BaseException:  # Ctrl-C: stop the workers; each removes its temp folder on SIGTERM
+            _stop_workers(pool)
+            raise
+        pool.shutdown(wait=True)
     else:
         for i in todo:
             items[i] = _run_one(scans[i], outs[i], kwargs)

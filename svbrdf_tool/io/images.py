@@ -92,6 +92,7 @@ def _write(path, array: np.ndarray, fmt: str, attrs: dict, channel_names=None):
     if channel_names is None:
         channel_names = {1: ["Y"], 2: ["R", "G"], 3: ["R", "G", "B"], 4: ["R", "G", "B", "A"]}[c]
     spec.channelnames = tuple(channel_names)
+    spec.attribute("DateTime", "")  # no timestamp (OIIO adds one to EXR/TIFF): same pixels, same bytes
     for k, v in attrs.items():
         spec.attribute(k, v)
     out = oiio.ImageOutput.create(os.fspath(path))
