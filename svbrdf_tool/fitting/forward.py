@@ -79,23 +79,30 @@ def all_led_geometry(rig: Rig, positions_mm: np.ndarray):
     The formula of :func:`svbrdf_tool.physics.light_geometry` without the gather
     (broadcasting the LED arrays), in float32 throughout.
     """
-    X = np.asarray(rig.led_positions_mm, DTYPE).T  # (3, L)
-    Nl = np.asarray(rig.led_normals, DTYPE).T
-    p = np.asarray(positions_mm, DTYPE).T  # (3, N)
-    d = X[:, None, :] - p[:, :, None]  # (3, N, L)
+    X = np.ascontiguousarray(np.asarray(rig.led_positions_mm, DTYPE).T)  # (3, L)
+    Nl = np.ascontiguousarray(np.asarray(rig.led_normals, DTYPE).T)
+    p = np.asarray(positions_mm, DTYPE)
+    N, L = p.shape[0], X.shape[1]
+    d = np.empty((3, N, L), DTYPE)
+    for i in range(3):  # 2-D broadcasts, the LED axis innermost (3-D ones are several times slower)
+        np.subtract(X[i][None, :], p[:, i : i + 1], out=d[i])
     r2 = d[0] * d[0]
     r2 += d[1] * d[1]
     r2 += d[2] * d[2]
     np.maximum(r2, DTYPE(1e-12), out=r2)
-    inv_r = 1 / np.sqrt(r2)
-    d *= inv_r
-    cos_led = Nl[0] * d[0]
-    cos_led += Nl[1] * d[1]
-    cos_led += Nl[2] * d[2]
+    inv_r = np.sqrt(r2)
+    np.divide(1, inv_r, out=inv_r)
+    for i in range(3):
+        d[i] *= inv_r
+    cos_led = Nl[0][None, :] * d[0]
+    cos_led += Nl[1][None, :] * d[1]
+    cos_led += Nl[2][None, :] * d[2]
     np.negative(cos_led, out=cos_led)
     np.maximum(cos_led, 0, out=cos_led)
-    g = cos_led * (inv_r * inv_r) * DTYPE(MM_PER_M * MM_PER_M)
-    g *= np.asarray(rig.led_intensity, DTYPE)[None, :]
+    g = inv_r
+    g *= inv_r
+    g *= cos_led
+    g *= (DTYPE(MM_PER_M * MM_PER_M) * np.asarray(rig.led_intensity, DTYPE))[None, :]
     if rig.angular_cos is not None:
         g *= np.interp(cos_led, np.asarray(rig.angular_cos, np.float64), np.asarray(rig.angular_value, np.float64)).astype(DTYPE)
     return soa(d), g
