@@ -54,7 +54,8 @@ def _actor_class(ray):
             from .reconstruct import ChunkProcessor
 
             net = load_model(model_dir, threads=threads)
-            self.proc = ChunkProcessor(net, Rig.from_device(device), patterns, n_experts, workers=1)
+            self.proc = ChunkProcessor(net, Rig.from_device(device), patterns, n_experts, workers=1,
+                                       led_intensity_rgb=device.led_intensity)
 
         def process(self, gray, positions_mm, rgb):
             return self.proc(gray, positions_mm, rgb)

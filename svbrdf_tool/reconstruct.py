@@ -138,9 +138,10 @@ class ChunkProcessor:
     keep one per worker (a Ray actor, a thread) and feed it chunks.
     """
 
-    def __init__(self, net, rig, patterns, n_experts: int, workers: int = 1):
+    def __init__(self, net, rig, patterns, n_experts: int, workers: int = 1, led_intensity_rgb=None):
         self.net, self.rig, self.patterns = net, rig, np.asarray(patterns, np.float32)
         self.n_experts, self.workers = int(n_experts), int(workers)
+        self.led_intensity_rgb = None if led_intensity_rgb is None else np.asarray(led_intensity_rgb, np.float32)
 
     def __call__(self, gray, positions_mm, rgb) -> dict:
         from .fitting import fit_lumitexels
@@ -161,7 +162,8 @@ class ChunkProcessor:
             rows = order[bounds[k]:bounds[k + 1]]
             if rows.size:
                 lum_sum[k] = out["specular"][rows].sum(axis=0, dtype=np.float64)
-        fit = fit_lumitexels(self.rig, positions_mm, out["diffuse"], out["specular"], rgb, self.patterns, workers=self.workers)
+        fit = fit_lumitexels(self.rig, positions_mm, out["diffuse"], out["specular"], rgb, self.patterns,
+                             workers=self.workers, led_intensity_rgb=self.led_intensity_rgb)
         t2 = time.perf_counter()
         cost = getattr(fit, "cost", None)
         normal, tangent, n_clamped = limit_normals(fit.normal, fit.tangent)
@@ -276,7 +278,8 @@ def reconstruct(
     gray = rgb.mean(axis=-1)
     slices = [slice(s, min(s + cfg.chunk, n_valid)) for s in range(0, n_valid, cfg.chunk)]
     if executor == "local":
-        processor = ChunkProcessor(net, rig, patterns_arr, n_experts, workers=cfg.workers)
+        processor = ChunkProcessor(net, rig, patterns_arr, n_experts, workers=cfg.workers,
+                                   led_intensity_rgb=device.led_intensity)
         results = (processor(gray[sl], positions[sl], rgb[sl]) for sl in slices)
     elif executor == "ray":
         from .dist import run_chunks
