@@ -134,7 +134,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--model", type=Path, default=ROOT / "models" / "default")
     ap.add_argument("--no-torch", action="store_true")
-    ap.add_argument("--no-arena", action="store_true", help="sessions without ONNX Runtime's CPU memory arena")
+    ap.add_argument("--arena", action="store_true", help="sessions with ONNX Runtime's CPU memory arena (the "
+                    "runtime's default is without)")
     ap.add_argument("--subset", type=int, nargs="*", default=[768, 3072], help="specular_leds sizes M to time")
     ap.add_argument("--ranks", type=int, nargs="*", default=[128, 256],
                     help="truncated-SVD ranks of the last layer's specular part to time and check")
@@ -160,7 +161,7 @@ def main(argv=None):
         truth = (probe_m[:512], probe_d[:512], probe_s[:512])
     else:
         m = bench_inputs(w, args.rows, rng)
-    factory = lambda data: ort.InferenceSession(data, session_options(args.threads, arena=not args.no_arena),
+    factory = lambda data: ort.InferenceSession(data, session_options(args.threads, arena=args.arena),
                                                 providers=["CPUExecutionProvider"])
     single_bytes = build_model(w).SerializeToString()
     single = factory(single_bytes)
@@ -170,7 +171,7 @@ def main(argv=None):
           f"latent {[W.shape[1] for W, _ in w['latent']]}")
     print(f"machine: {platform.machine()}, {os.cpu_count()} cpus, load avg {os.getloadavg()[0]:.2f}; onnxruntime "
           f"{ort.__version__}, {args.threads} intra-op threads; {args.rows} rows in chunks of {args.chunk}"
-          f"{'' if not args.no_arena else ', no memory arena'}")
+          f"{', memory arena on' if args.arena else ''}")
     e = np.concatenate([single.run(["expert"], {"measurements": m[s:s + args.chunk]})[0]
                         for s in range(0, min(len(m), 20000), args.chunk)])
     print(f"experts of the first {len(e)} rows:", np.bincount(e, minlength=w["n_experts"]).tolist(), flush=True)
@@ -213,6 +214,8 @@ def main(argv=None):
     lowrank = {}
     probe = truth[0] if truth is not None else m[:512]
     full_out = single.run(None, {"measurements": probe})
+    del single
+    gc.collect()
     H = w["latent"][-1][0].shape[0]
     for r in args.ranks:
         sess = factory(build_lowrank_model(w, r).SerializeToString())
@@ -223,6 +226,8 @@ def main(argv=None):
         ref = full_out[1]
         rel = np.abs(spec - ref).max(1) / np.maximum(np.abs(ref).max(1), 1e-30)
         log_rms = float(np.sqrt(np.mean((np.log1p(np.maximum(spec, 0)) - np.log1p(np.maximum(ref, 0))) ** 2)))
+        del sess
+        gc.collect()
         _, _, S = lowrank_factors(w, r)
         lowrank[r] = {"max_rel_vs_full": float(rel.max()), "median_rel_vs_full": float(np.median(rel)),
                       "log1p_rms_vs_full": log_rms, "energy_kept": float((S[:r] ** 2).sum() / (S ** 2).sum()),
@@ -246,8 +251,6 @@ def main(argv=None):
     print(f"measured speed-up single / all-experts: {speedup:.3f} = {speedup / ratio:.0%} of the FLOP ratio "
           f"(target >= 80 %): {'PASS' if speedup >= 0.8 * ratio else 'FAIL'}")
     print(f"single graph / host-side routing: {vs_host:.3f} (target >= 0.9): {'PASS' if vs_host >= 0.9 else 'FAIL'}")
-    del single
-    gc.collect()
     shares, _ = profile_last_layer(single_bytes, m[:args.chunk], args.threads)
     last = shares.get("last_specular_gemm", 0) + shares.get("last_specular_expm1", 0) + shares.get("last_diffuse_gemm", 0)
     print(f"\ntime in the latent transform's last layer ({L}-wide specular part + diffuse): {last:.1%} of the run "

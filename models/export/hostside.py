@@ -224,7 +224,7 @@ def torch_model_from_weights(weights: dict):
                 latent_hidden=lat_hidden, leaky_slope=w["leaky_slope"], use_position=w["use_position"],
                 pos_scale_mm=w["pos_scale_mm"], dropout=0.0)
     model = CaptureNet(arch)
-    t = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32))
+    t = lambda a: torch.from_numpy(np.array(a, np.float32))  # a writable copy
     with torch.no_grad():
         model.in_scale.copy_(t(w["in_scale"]))
         model.input_norm.running_mean.copy_(t(w["in_mean"]))

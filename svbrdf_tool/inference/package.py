@@ -341,7 +341,8 @@ def _check_metadata(session, card, onnx_path):
             raise InputError(f"metadata {key} = {_short(meta[key])} disagrees with card.json ({_short(value)})", onnx_path)
 
 
-def load_model(model_dir, threads: int = DEFAULT_THREADS, providers=None, spinning: bool = True) -> ModelPackage:
+def load_model(model_dir, threads: int = DEFAULT_THREADS, providers=None, spinning: bool = True,
+               arena: bool = False) -> ModelPackage:
     """Open and validate a model package folder.
 
     Parameters
@@ -354,6 +355,8 @@ def load_model(model_dir, threads: int = DEFAULT_THREADS, providers=None, spinni
         Execution providers; default CUDA when available, then CPU.
     spinning : bool
         Allow ONNX Runtime's idle threads to spin (set False on a shared machine).
+    arena : bool
+        ONNX Runtime's CPU memory arena (off: ~3.4 GB peak at 16k rows instead of ~5.2 GB).
 
     Raises
     ------
@@ -386,7 +389,7 @@ def load_model(model_dir, threads: int = DEFAULT_THREADS, providers=None, spinni
         raise InputError(f"has {patterns.shape[0]} patterns, card.json says {card['n_patterns']}", pat_path)
     if patterns_sha256(patterns) != card["patterns"]["sha256"]:
         raise InputError("patterns sha256 differs from card.json", pat_path)
-    session = open_session(onnx_path, threads=threads, providers=providers, spinning=spinning)
+    session = open_session(onnx_path, threads=threads, providers=providers, spinning=spinning, arena=arena)
     leds = _check_interface(session, card, onnx_path)
     _check_metadata(session, card, onnx_path)
     return ModelPackage(path=model_dir, card=card, session=session, supports_specular_leds=leds)

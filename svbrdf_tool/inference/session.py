@@ -3,7 +3,7 @@
 Settings measured on the project's 2-core CPU machine (docs/inference.md):
 ``intra_op_num_threads`` = 2 (configurable), ``inter_op_num_threads`` = 1,
 sequential execution, ``ORT_ENABLE_ALL`` graph optimisation, denormals flushed to
-zero.  The CUDA execution provider is used first when this onnxruntime build
+zero, no CPU memory arena.  The CUDA execution provider is used first when this onnxruntime build
 has it (``onnxruntime-gpu``); nodes it lacks (the sequence ops of the expert
 loop) fall back to the CPU provider inside the same session.
 """
@@ -27,7 +27,7 @@ def available_providers() -> list[str]:
     return order + ["CPUExecutionProvider"]
 
 
-def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True, arena: bool = True):
+def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True, arena: bool = False):
     """The ``onnxruntime.SessionOptions`` used for every model package.
 
     Parameters
@@ -37,8 +37,9 @@ def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True, arena
     spinning : bool
         Let idle pool threads spin; set False when other processes share the cores.
     arena : bool
-        ONNX Runtime's CPU memory arena: keeps the largest chunk's buffers between runs
-        (peak RSS ~5.2 GB at 16,384 rows of the default model, ~3.4 GB without it).
+        ONNX Runtime's CPU memory arena, which keeps the largest chunk's buffers between
+        runs.  Off by default: peak RSS at 16,384 rows of the default model is ~3.4 GB
+        without it and ~5.2 GB with it, at the same speed (docs/inference.md).
     """
     import onnxruntime as ort
 
@@ -57,7 +58,8 @@ def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True, arena
     return so
 
 
-def open_session(path: str | os.PathLike, threads: int = DEFAULT_THREADS, providers=None, spinning: bool = True):
+def open_session(path: str | os.PathLike, threads: int = DEFAULT_THREADS, providers=None, spinning: bool = True,
+                 arena: bool = False):
     """An ``onnxruntime.InferenceSession`` for ``path``; a file ONNX Runtime cannot load is an :class:`InputError`."""
     import onnxruntime as ort
 
@@ -65,7 +67,7 @@ def open_session(path: str | os.PathLike, threads: int = DEFAULT_THREADS, provid
     if not path.is_file():
         raise InputError("model file not found", path)
     try:
-        return ort.InferenceSession(os.fspath(path), session_options(threads, spinning),
+        return ort.InferenceSession(os.fspath(path), session_options(threads, spinning, arena),
                                     providers=list(providers) if providers else available_providers())
     except InputError:
         raise
