@@ -14,6 +14,7 @@ The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json``
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -80,12 +81,40 @@ def _clean_leftovers(out_root: Path) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
+_IN_WORKER = False
+
+
+@contextlib.contextmanager
+def _sigint_blocked():
+    """SIGINT blocked in this thread while the block starts child processes; delivered when it ends.
+
+    Children inherit the signal mask through fork and exec, so a Ctrl-C that arrives
+    while a spawned worker still imports (before its initializer ignores SIGINT)
+    cannot make it print a traceback; this process gets the Ctrl-C afterwards.
+    """
+    import signal
+
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()  # starting it later would unblock SIGINT again (it does so after its own start)
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def _exit_on_sigterm(signum, frame):
     raise SystemExit(128 + signum)  # unwinds: atomic output folders remove their temp folders
 
 
 def _worker_init() -> None:
     """Batch worker processes leave Ctrl-C to the parent, which stops them with SIGTERM."""
+    global _IN_WORKER
+    _IN_WORKER = True
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
 
@@ -106,6 +135,15 @@ def _stop_workers(pool: ProcessPoolExecutor) -> None:
 
 
 def _run_one(scan: str, out: str, kwargs: dict) -> BatchItem:
+    try:
+        return _reconstruct_one(scan, out, kwargs)
+    except SystemExit as e:
+        if _IN_WORKER:  # SIGTERM from a stopping batch, temp folder removed: end this worker, take no next scan
+            os._exit(e.code if isinstance(e.code, int) else 1)
+        raise
+
+
+def _reconstruct_one(scan: str, out: str, kwargs: dict) -> BatchItem:
     from .reconstruct import reconstruct_to_folder
 
     t0 = time.perf_counter()
@@ -173,7 +211,8 @@ def batch(
         pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_worker_init)
         try:
-            futures = {pool.submit(_run_one, scans[i], outs[i], kwargs): i for i in todo}
+            with _sigint_blocked():  # workers start in submit(); see _sigint_blocked
+                futures = {pool.submit(_run_one, scans[i], outs[i], kwargs): i for i in todo}
             for f in as_completed(futures):
                 i = futures[f]
                 try:

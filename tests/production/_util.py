@@ -99,3 +99,34 @@ def camera_size(scan_dir: Path) -> tuple[int, int]:
 def noise_image(shape, seed: int = 1) -> np.ndarray:
     """Uniform noise in [0.1, 0.3]: compresses badly, so cutting a file in half cuts pixel data."""
     return np.random.default_rng(seed).uniform(0.1, 0.3, shape).astype(np.float32)
+
+
+def interrupt_while_writing(args, watch: Path, delay_s: float = 2.0, timeout: float = 90) -> tuple[int, str]:
+    """Run ``svbrdf-tool ARGS`` in a subprocess; Ctrl-C it ``delay_s`` after a temp output folder appears in ``watch``.
+
+    The process runs in its own session and SIGINT goes to its whole process group,
+    as a terminal's Ctrl-C does (worker processes included).  Returns (exit code, stderr).
+    """
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = "import sys; from svbrdf_tool.cli import main; main(sys.argv[1:])"
+    proc = subprocess.Popen([sys.executable, "-c", code, *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        t0 = time.monotonic()
+        while not (Path(watch).is_dir() and any(".tmp-" in p.name for p in Path(watch).iterdir())):
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() - t0 < timeout, "the run never started writing"
+            time.sleep(0.05)
+        time.sleep(delay_s)  # model loaded, pixels being read or texels fitted
+        assert proc.poll() is None, "finished before the interrupt: make the case longer"
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.returncode, err

@@ -16,7 +16,8 @@ import pytest
 
 from svbrdf_tool.batch import SUMMARY_FILE, batch, is_complete, output_names, summary_table
 
-from ._util import FAULT_RES, frame_path, leftovers, maps_digest, run_cli, tree_digest
+from ._util import (FAULT_RES, assert_one_line, frame_path, interrupt_while_writing, leftovers, maps_digest,
+                    run_cli, tree_digest)
 
 
 @pytest.fixture
@@ -185,3 +186,20 @@ def test_is_complete_never_raises(tmp_path, text):
 
 def test_is_complete_on_a_real_output(reference_out):
     assert is_complete(reference_out)
+
+
+def test_ctrl_c_with_jobs_2_then_resume(capfd, scans, prod_model, tmp_path):
+    """Ctrl-C while two worker processes reconstruct: exit 130, one line, no temp folder, no scan started after it;
+    the next run finishes the batch."""
+    out_root = tmp_path / "out"
+    good = [scans[0], scans[1], scans[0].parent / "delta"]
+    shutil.copytree(scans[0], good[2])
+    code, err = interrupt_while_writing(["batch", *good, "-o", out_root, "--model", prod_model, "--resolution", 64,
+                                         "--jobs", 2, "-q"], watch=out_root)
+    assert code == 130, err
+    assert_one_line(code, err, prefix="interrupted")
+    assert leftovers(out_root) == []
+    assert not (out_root / "delta").exists(), "a scan was started after the interrupt"
+    code, out, _ = _batch(capfd, prod_model, out_root, *good, extra=["--jobs", 2])
+    assert code == 0 and out.strip().splitlines()[-1].endswith("0 failed")
+    assert all(is_complete(out_root / s.name) for s in good)

@@ -22,10 +22,7 @@ import errno
 import json
 import os
 import shutil
-import signal
 import subprocess
-import sys
-import time
 import tracemalloc
 import zipfile
 from pathlib import Path
@@ -36,8 +33,8 @@ import pytest
 from svbrdf_tool.io.images import read_image, write_exr, write_png8, write_png16, write_tiff16
 from svbrdf_tool.patterns import save_patterns
 
-from ._util import (FAULT_RES, assert_one_line, camera_size, edit_json, edit_manifest, frame_path, leftovers,
-                    noise_image, run_cli, tree_digest)
+from ._util import (FAULT_RES, assert_one_line, camera_size, edit_json, edit_manifest, frame_path,
+                    interrupt_while_writing, leftovers, noise_image, run_cli, tree_digest)
 
 ALLOC_LIMIT_BYTES = 64 << 20
 """Peak traced allocation allowed while refusing a huge declared size: the declared
@@ -549,26 +546,10 @@ def test_read_only_filesystem(bench, tmp_path):
 
 
 # ---------------------------------------------------------------------------- Ctrl-C
-def _interrupt(scan, model, out, workers, timeout=60):
-    """Start ``svbrdf-tool reconstruct`` in a subprocess, SIGINT it while it works; returns (code, stderr)."""
-    code = "import sys; from svbrdf_tool.cli import main; main(sys.argv[1:])"
-    args = [sys.executable, "-c", code, "reconstruct", str(scan), "-o", str(out), "--model", str(model),
-            "--resolution", "64", "--workers", str(workers), "-q"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        t0 = time.monotonic()
-        while not any(p.name.startswith(f".{out.name}.tmp-") for p in out.parent.iterdir()):
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() - t0 < timeout, "the run never started writing"
-            time.sleep(0.05)
-        time.sleep(2.0)  # model loaded, pixels being read or texels fitted (the whole run takes ~10 s)
-        assert proc.poll() is None, "finished before the interrupt: make the case longer"
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    return proc.returncode, err
+def _interrupt(scan, model, out, workers):
+    """Ctrl-C ``reconstruct`` at resolution 64 (about 10 s of work) two seconds after its temp folder appears."""
+    return interrupt_while_writing(["reconstruct", scan, "-o", out, "--model", model, "--resolution", 64,
+                                    "--workers", workers, "-q"], watch=Path(out).parent)
 
 
 @pytest.mark.parametrize("workers", [1, 2])
