@@ -144,8 +144,15 @@ def tiny_model_dir(tmp_path_factory) -> Path:
     from svbrdf_tool.training.trainer import train
 
     root = tmp_path_factory.mktemp("tiny-model")
+    import torch
+
     with single_torch_thread():
-        train(load_config("tiny"), root / "run", progress=False, command="tests/conftest.py tiny_model_dir")
+        try:
+            train(load_config("tiny"), root / "run", progress=False, command="tests/conftest.py tiny_model_dir")
+        finally:
+            # training flushes denormals (torch.set_flush_denormal) for this whole process; later
+            # tests (hypothesis float strategies, subnormal physics checks) need IEEE behaviour back
+            torch.set_flush_denormal(False)
     export_run(root / "run", root / "model")
     return root / "model"
 
