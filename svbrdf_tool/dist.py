@@ -33,12 +33,33 @@ def _ray():
     return ray
 
 
+CONNECT_TIMEOUT_S = 5.0
+"""How long :func:`init_ray` waits for a TCP connection to ``HOST:PORT`` before refusing the address
+(``ray.init`` itself retries an unreachable address for minutes, logging to stderr)."""
+
+
+def _probe(address: str) -> None:
+    """Refuse ``HOST:PORT`` (or ``ray://HOST:PORT``) when nothing accepts a TCP connection there."""
+    import socket
+
+    hostport = address.split("://", 1)[1] if "://" in address else address
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto" and other forms Ray resolves itself
+    try:
+        socket.create_connection((host.strip("[]") or "127.0.0.1", int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as e:
+        raise SvbrdfError(f"cannot reach the Ray cluster at {address} ({e.strerror or e}); start it with "
+                          f"'ray start --head' or check --address") from None
+
+
 def init_ray(address: str | None = None):
     """Connect to ``address`` or start a local Ray instance (once per process)."""
     ray = _ray()
     if not ray.is_initialized():
         kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
         if address:
+            _probe(address)
             ray.init(address=address, **kwargs)
         else:
             ray.init(num_cpus=os.cpu_count() or 1, **kwargs)

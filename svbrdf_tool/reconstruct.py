@@ -143,17 +143,38 @@ class ChunkProcessor:
         self.n_experts, self.workers = int(n_experts), int(workers)
         self.led_intensity_rgb = None if led_intensity_rgb is None else np.asarray(led_intensity_rgb, np.float32)
 
-    def __call__(self, gray, positions_mm, rgb) -> dict:
-        from .fitting import fit_lumitexels
+    def infer(self, gray, positions_mm) -> dict:
+        """The network's outputs for one chunk, each row independent of the chunk's other rows.
 
-        t0 = time.perf_counter()
-        out = self.net.run(gray, positions_mm=positions_mm, chunk=max(len(gray), 1), progress=False)
-        t1 = time.perf_counter()
+        ONNX Runtime's CPU matrix kernels give the same values for a row in any batch
+        of two or more rows, but a one-row product takes another kernel that rounds
+        differently in the last bit (which the fit can amplify).  A row alone in its
+        expert's batch, or alone in the chunk, is therefore computed again as a pair
+        with itself, so the maps do not depend on how the texels were chunked.
+        """
+        run = lambda g, p: self.net.run(g, positions_mm=p, chunk=max(len(g), 1), progress=False)
+        out = run(gray, positions_mm)
         e = out["expert"].astype(np.int64)
         if e.size and (e.min() < 0 or e.max() >= self.n_experts):  # a broken graph: refuse before bincount
             bad = int(e.min()) if e.min() < 0 else int(e.max())
             raise InputError(f"the model's expert output holds index {bad}, outside 0..{self.n_experts - 1} "
                              f"(n_experts of its card.json)", getattr(self.net, "path", None))
+        lone = np.flatnonzero(np.bincount(e, minlength=self.n_experts)[e] == 1) if e.size > 1 else np.arange(e.size)
+        if lone.size:
+            twice = np.repeat(lone, 2)
+            again = run(np.asarray(gray)[twice], None if positions_mm is None else np.asarray(positions_mm)[twice])
+            if np.array_equal(again["expert"][::2], out["expert"][lone]):  # same routing (always, for a sane graph)
+                for k, v in out.items():
+                    v[lone] = again[k][::2]
+        return out
+
+    def __call__(self, gray, positions_mm, rgb) -> dict:
+        from .fitting import fit_lumitexels
+
+        t0 = time.perf_counter()
+        out = self.infer(gray, positions_mm)
+        t1 = time.perf_counter()
+        e = out["expert"].astype(np.int64)
         counts = np.bincount(e, minlength=self.n_experts)
         lum_sum = np.zeros((self.n_experts, out["specular"].shape[1]), np.float64)
         order = np.argsort(e, kind="stable")  # per-expert lumitexel sums for the gating picture
