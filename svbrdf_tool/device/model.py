@@ -263,6 +263,13 @@ def _array(doc_leds: dict, npz, key: str, path, shape_tail, dtype, default=None,
 
 def device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Device:
     """Build a :class:`Device` from a parsed, schema-valid device document."""
+    try:
+        return _device_from_json(doc, path, base_dir)
+    except OverflowError as e:  # e.g. an integer of 400 digits where a coordinate or an index belongs
+        raise InputError(f"a number is out of range ({e})", path) from None
+
+
+def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Device:
     validate(doc, "device", path)
     base_dir = Path(base_dir) if base_dir is not None else Path(".")
     leds = doc["leds"]

@@ -1,0 +1,189 @@
+"""Property-based tests (hypothesis) of the device parser (issue 5 item 3).
+
+The scan manifest parser's properties live in tests/capture/test_properties.py;
+this file adds the device file: any mutation of a valid device.json (a value
+replaced by any JSON value anywhere, a key deleted or added, the text cut or a
+byte changed, the .npz beside it damaged) either loads or raises
+:class:`SvbrdfError` with a one-line message -- never another exception.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from svbrdf_tool.device import load_device
+from svbrdf_tool.device.model import Device
+from svbrdf_tool.errors import SvbrdfError
+
+N_LEDS = 8
+
+JSON = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=12),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=3),
+    max_leaves=10,
+)
+SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+def small_device_doc() -> dict:
+    """lightstage-mini's camera and sample with its first 8 LEDs inline (2 groups): small, valid."""
+    doc = load_device("builtin:lightstage-mini").to_json()
+    full = load_device("builtin:lightstage-mini")
+    doc["leds"] = {
+        "count": N_LEDS,
+        "positions_mm": full.led_positions_mm[:N_LEDS].tolist(),
+        "normals": full.led_normals[:N_LEDS].tolist(),
+        "intensity": full.led_intensity[:N_LEDS].tolist(),
+        "groups": [i // 4 for i in range(N_LEDS)],
+        "panel_rc": full.led_panel_rc[:N_LEDS].tolist(),
+        "angular_profile": {"cos": [0.0, 0.5, 1.0], "value": [0.2, 0.8, 1.0]},
+    }
+    return doc
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    d = tmp_path_factory.mktemp("device-props")
+    doc = small_device_doc()
+    (d / "device.json").write_text(json.dumps(doc))
+    assert isinstance(load_device(d / "device.json"), Device)  # control: the unmutated file loads
+    dev = load_device("builtin:lightstage-mini")
+    dev.save(d / "arrays" / "device.json")  # the .npz form
+    assert load_device(d / "arrays" / "device.json").n_leds == dev.n_leds
+    return d, doc
+
+
+def _paths(doc, prefix=()):
+    yield prefix
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield from _paths(v, prefix + (i,))
+
+
+def _set(doc, path, value):
+    if not path:
+        return value
+    node = doc
+    for k in path[:-1]:
+        node = node[k]
+    node[path[-1]] = value
+    return doc
+
+
+def _loads_or_one_line_error(path: Path):
+    try:
+        dev = load_device(path)
+    except SvbrdfError as e:
+        assert "\n" not in str(e), str(e)
+        return None
+    assert dev.n_leds >= 1
+    assert len(dev.fingerprint) == 64  # a loaded device is usable: its identity can be computed
+    return dev
+
+
+@SETTINGS
+@given(data=st.data())
+def test_any_value_anywhere(base, tmp_path, data):
+    d, doc = base
+    paths = list(_paths(doc))
+    path = data.draw(st.sampled_from(paths), label="path")
+    mutated = _set(copy.deepcopy(doc), path, data.draw(JSON, label="value"))
+    f = tmp_path / "device.json"
+    f.write_text(json.dumps(mutated, allow_nan=True))
+    _loads_or_one_line_error(f)
+
+
+EDGE_NUMBERS = st.sampled_from([2**63, -2**63 - 1, 2**70, 2**1100, -(2**1100), -1, 0, 1e308, -1e308, 5e-324,
+                                 float("nan"), float("inf"), float("-inf"), True, 0.5, "1"]) | st.integers() | st.floats()
+
+
+@SETTINGS
+@given(data=st.data())
+def test_any_number_replaced_by_an_edge_value(base, tmp_path, data):
+    """Numbers are most of a device file: each numeric leaf gets huge, tiny, negative, non-finite or mistyped values."""
+    d, doc = base
+    leaves = [p for p in _paths(doc) if p and isinstance(_get(doc, p), (int, float)) and not isinstance(_get(doc, p), bool)]
+    mutated = copy.deepcopy(doc)
+    for _ in range(data.draw(st.integers(1, 3), label="edits")):
+        _set(mutated, data.draw(st.sampled_from(leaves), label="leaf"), data.draw(EDGE_NUMBERS, label="value"))
+    f = tmp_path / "device.json"
+    f.write_text(json.dumps(mutated, allow_nan=True))
+    _loads_or_one_line_error(f)
+
+
+@SETTINGS
+@given(data=st.data())
+def test_keys_deleted_or_added(base, tmp_path, data):
+    d, doc = base
+    mutated = copy.deepcopy(doc)
+    dict_paths = [p for p in _paths(mutated) if isinstance(_get(mutated, p), dict)]
+    for _ in range(data.draw(st.integers(1, 3), label="edits")):
+        p = data.draw(st.sampled_from(dict_paths), label="dict")
+        node = _get(mutated, p)
+        if node and data.draw(st.booleans(), label="delete"):
+            node.pop(data.draw(st.sampled_from(sorted(node)), label="key"))
+        else:
+            node[data.draw(st.sampled_from(["arrays", "flat_field", "extra", "count", "scale", "K"]), label="new")] = \
+                data.draw(JSON, label="value")
+        dict_paths = [q for q in _paths(mutated) if isinstance(_get(mutated, q), dict)]
+    f = tmp_path / "device.json"
+    f.write_text(json.dumps(mutated, allow_nan=True))
+    _loads_or_one_line_error(f)
+
+
+def _get(doc, path):
+    for k in path:
+        doc = doc[k]
+    return doc
+
+
+@SETTINGS
+@given(data=st.data())
+def test_text_cut_or_changed(base, tmp_path, data):
+    d, doc = base
+    text = json.dumps(doc).encode()
+    if data.draw(st.booleans(), label="cut"):
+        text = text[: data.draw(st.integers(0, len(text) - 1), label="at")]
+    else:
+        i = data.draw(st.integers(0, len(text) - 1), label="at")
+        text = text[:i] + bytes([data.draw(st.integers(0, 255), label="byte")]) + text[i + 1:]
+    f = tmp_path / "device.json"
+    f.write_bytes(text)
+    _loads_or_one_line_error(f)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_npz_damaged(base, tmp_path, data):
+    """The LED arrays' .npz cut short, a byte changed, or one array replaced by any shape and dtype."""
+    d, _ = base
+    src = d / "arrays"
+    for name in ("device.json", "device.npz"):
+        (tmp_path / name).write_bytes((src / name).read_bytes())
+    npz = tmp_path / "device.npz"
+    kind = data.draw(st.sampled_from(["cut", "byte", "array"]), label="kind")
+    raw = npz.read_bytes()
+    if kind == "cut":
+        npz.write_bytes(raw[: data.draw(st.integers(0, len(raw) - 1), label="at")])
+    elif kind == "byte":
+        i = data.draw(st.integers(0, len(raw) - 1), label="at")
+        npz.write_bytes(raw[:i] + bytes([(raw[i] + data.draw(st.integers(1, 255), label="delta")) % 256]) + raw[i + 1:])
+    else:
+        arrays = dict(np.load(src / "device.npz"))
+        key = data.draw(st.sampled_from(sorted(arrays)), label="key")
+        shape = tuple(data.draw(st.lists(st.integers(0, 5), max_size=3), label="shape"))
+        dtype = data.draw(st.sampled_from(["<f8", "<f4", "<i8", "|u1", "|b1", "<c8", "<U3"]), label="dtype")
+        arrays[key] = np.zeros(shape, dtype)
+        np.savez(npz, **arrays)
+    _loads_or_one_line_error(tmp_path / "device.json")
