@@ -1,14 +1,9 @@
 """Fixtures of the production suite (batch, Ray, faults, determinism).
 
-The shared ``mini_scan_dir`` of tests/conftest.py cannot be reconstructed with
-``tiny_model_dir``: it is rendered at half camera resolution, so its device
-(128 x 128 camera) has another fingerprint than the builtin lightstage-mini the
-model was trained for, and ``reconstruct`` refuses it (as it must).  This suite
-therefore renders its own scan on ``builtin:lightstage-mini`` at full camera
-resolution (256 x 256), once per session.
-
 - ``prod_model``: the tiny model package (tiny_model_dir), never modified.
-- ``prod_scan``: the scan above (16-bit TIFF brackets, 8 captures), never modified.
+- ``prod_scan``: the shared ``mini_scan_dir`` (brushed metal on lightstage-mini, camera
+  128 x 128: another camera at the trained pose, which the model's lighting fingerprint
+  accepts; 16-bit TIFF brackets, 8 captures), never modified.
 - ``reference_out``: one local reconstruction of it at :data:`REF_RES`
   (``reconstruct_to_folder``, workers 1), the output every comparison uses.
 - ``scan_copy`` / ``model_copy`` / ``earlier_out``: per-test copies to break.
@@ -30,14 +25,8 @@ def prod_model(tiny_model_dir) -> Path:
 
 
 @pytest.fixture(scope="session")
-def prod_scan(tmp_path_factory, prod_model) -> Path:
-    """A noisy 16-bit scan of brushed metal on builtin:lightstage-mini (camera 256 x 256) under the tiny model's patterns."""
-    from svbrdf_tool.simulate import simulate
-
-    out = tmp_path_factory.mktemp("prod-scan") / "brushed"
-    simulate(out, material="brushed", device="builtin:lightstage-mini", patterns=prod_model / "patterns.npy",
-             resolution=32, camera_scale=1.0, holdout=0, seed=3, workers=2, progress=False)
-    return out
+def prod_scan(mini_scan_dir) -> Path:
+    return mini_scan_dir
 
 
 @pytest.fixture(scope="session")

@@ -194,8 +194,8 @@ def test_ctrl_c_with_jobs_2_then_resume(capfd, scans, prod_model, tmp_path):
     out_root = tmp_path / "out"
     good = [scans[0], scans[1], scans[0].parent / "delta"]
     shutil.copytree(scans[0], good[2])
-    code, err = interrupt_while_writing(["batch", *good, "-o", out_root, "--model", prod_model, "--resolution", 64,
-                                         "--jobs", 2, "-q"], watch=out_root)
+    code, err = interrupt_while_writing(["batch", *good, "-o", out_root, "--model", prod_model, "--resolution", 128,
+                                         "--jobs", 2, "-q"], watch=out_root, delay_s=1.5)
     assert code == 130, err
     assert_one_line(code, err, prefix="interrupted")
     assert leftovers(out_root) == []

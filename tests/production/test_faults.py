@@ -226,10 +226,12 @@ def test_symlinked_frames_folder_leaving_the_scan(bench):
 
 
 def _scan_with_device_file(scan) -> Path:
-    """Give the scan its own device.json (+ device.npz) equal to the builtin preset; returns the JSON path."""
+    """Write the scan's device afresh as scan/device.json + device.npz (Device.save) and point scan.json at it."""
     from svbrdf_tool.device import load_device
 
-    path = load_device("builtin:lightstage-mini").save(scan / "device.json")
+    ref = json.loads((scan / "scan.json").read_text())["device"]
+    dev = load_device(ref) if ref.startswith("builtin:") else load_device(scan / ref)
+    path = dev.save(scan / "device.json")
     edit_manifest(scan, lambda d: d.update(device="device.json"))
     return path
 
@@ -295,14 +297,13 @@ def _no_pixels(monkeypatch):
 
 
 def test_device_fingerprint_differs_from_the_model(bench, monkeypatch):
-    """The scan's device (radiometric scale changed, recorded fingerprint updated) is not the model's device.
-
-    Refused from the headers, before any pixel is read.
+    """The scan's device (sample region 180 mm instead of 200 mm, recorded fingerprint updated) is not the
+    model's device: the lighting fingerprint differs too.  Refused from the headers, before any pixel is read.
     """
     from svbrdf_tool.device import load_device
 
     dev = _scan_with_device_file(bench.scan)
-    edit_json(dev, lambda d: d["radiometry"].update(scale=2.0))
+    edit_json(dev, lambda d: d["sample"].update(size_mm=[180.0, 180.0]))
     fp = load_device(dev).fingerprint
     edit_manifest(bench.scan, lambda d: d.update(device_fingerprint=fp))
     _no_pixels(monkeypatch)
@@ -547,9 +548,9 @@ def test_read_only_filesystem(bench, tmp_path):
 
 # ---------------------------------------------------------------------------- Ctrl-C
 def _interrupt(scan, model, out, workers):
-    """Ctrl-C ``reconstruct`` at resolution 64 (about 10 s of work) two seconds after its temp folder appears."""
-    return interrupt_while_writing(["reconstruct", scan, "-o", out, "--model", model, "--resolution", 64,
-                                    "--workers", workers, "-q"], watch=Path(out).parent)
+    """Ctrl-C ``reconstruct`` at resolution 128 (about 10 s of work here) 1.5 s after its temp folder appears."""
+    return interrupt_while_writing(["reconstruct", scan, "-o", out, "--model", model, "--resolution", 128,
+                                    "--workers", workers, "-q"], watch=Path(out).parent, delay_s=1.5)
 
 
 @pytest.mark.parametrize("workers", [1, 2])
