@@ -9,9 +9,9 @@ Tolerance: none; files are compared by sha256.  What makes it hold:
   as a pair (ONNX Runtime's one-row kernel rounds differently from the batched one);
 - images carry no timestamp (``io.images`` writes no DateTime).
 
-Without the first two, texels differed by up to 2e-5 in rho_d at --chunk 333 and
-by 0.03 in the normal (tangent flipped on near-isotropic texels) at --chunk 1
-(measured on this scan with both switched off).
+Without the first two, 4 of 576 texels differed by up to 2e-6 in rho_d and 6e-5 in
+rho_s at --chunk 333, and at --chunk 1 the normal moved by up to 0.03 (tangent flipped
+on near-isotropic texels) (measured with both switched off).
 The Ray executor is compared in test_ray.py.
 """
 
