@@ -108,10 +108,15 @@ EDGE_NUMBERS = st.sampled_from([2**63, -2**63 - 1, 2**70, 2**1100, -(2**1100), -
                                  float("nan"), float("inf"), float("-inf"), True, 0.5, "1"]) | st.integers() | st.floats()
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # 1e308 coordinates load (see docstring)
 @SETTINGS
 @given(data=st.data())
 def test_any_number_replaced_by_an_edge_value(base, tmp_path, data):
-    """Numbers are most of a device file: each numeric leaf gets huge, tiny, negative, non-finite or mistyped values."""
+    """Numbers are most of a device file: each numeric leaf gets huge, tiny, negative, non-finite or mistyped values.
+
+    (Finite but absurd magnitudes such as 1e308 mm still load, with numpy overflow warnings
+    in the normalisation and the fingerprint: the schema has no bounds on coordinates.)
+    """
     d, doc = base
     leaves = [p for p in _paths(doc) if p and isinstance(_get(doc, p), (int, float)) and not isinstance(_get(doc, p), bool)]
     mutated = copy.deepcopy(doc)
