@@ -14,7 +14,6 @@ The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json``
 
 from __future__ import annotations
 
-import contextlib
 import json
 import multiprocessing
 import os
@@ -25,6 +24,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from ._signals import sigint_blocked
 from .errors import InputError, SvbrdfError
 
 SUMMARY_FILE = "batch-summary.json"
@@ -82,29 +82,6 @@ def _clean_leftovers(out_root: Path) -> None:
 
 
 _IN_WORKER = False
-
-
-@contextlib.contextmanager
-def _sigint_blocked():
-    """SIGINT blocked in this thread while the block starts child processes; delivered when it ends.
-
-    Children inherit the signal mask through fork and exec, so a Ctrl-C that arrives
-    while a spawned worker still imports (before its initializer ignores SIGINT)
-    cannot make it print a traceback; this process gets the Ctrl-C afterwards.
-    """
-    import signal
-
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    from multiprocessing import resource_tracker
-
-    resource_tracker.ensure_running()  # starting it later would unblock SIGINT again (it does so after its own start)
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def _exit_on_sigterm(signum, frame):
@@ -211,7 +188,7 @@ def batch(
         pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_worker_init)
         try:
-            with _sigint_blocked():  # workers start in submit(); see _sigint_blocked
+            with sigint_blocked():  # workers start in submit(); see svbrdf_tool._signals
                 futures = {pool.submit(_run_one, scans[i], outs[i], kwargs): i for i in todo}
             for f in as_completed(futures):
                 i = futures[f]

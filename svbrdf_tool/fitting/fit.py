@@ -36,7 +36,6 @@ figures: docs/fitting.md.
 from __future__ import annotations
 
 import atexit
-import contextlib
 import hashlib
 import os
 import threading
@@ -46,6 +45,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .._signals import sigint_blocked
 from ..errors import InputError
 from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
 from ..physics.lumitexel import Rig
@@ -507,29 +507,6 @@ def _digest(a) -> str:
     return "-" if a is None else hashlib.sha1(np.ascontiguousarray(a).tobytes()).hexdigest()
 
 
-@contextlib.contextmanager
-def _sigint_blocked():
-    """SIGINT blocked in this thread while the block starts child processes; delivered when it ends.
-
-    Children inherit the signal mask through fork and exec, so a Ctrl-C that arrives
-    while a spawned worker still imports (before its initializer ignores SIGINT)
-    cannot make it print a traceback; this process gets the Ctrl-C afterwards.
-    """
-    import signal
-
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    from multiprocessing import resource_tracker
-
-    resource_tracker.ensure_running()  # starting it later would unblock SIGINT again (it does so after its own start)
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
 def _spawn_pool(workers: int, static: FitContext):
     import multiprocessing as mp
 
@@ -538,7 +515,7 @@ def _spawn_pool(workers: int, static: FitContext):
         try:
             for k in _THREAD_ENV:
                 os.environ[k] = "1"
-            with _sigint_blocked():  # see _sigint_blocked: no KeyboardInterrupt traceback from a starting worker
+            with sigint_blocked():  # see svbrdf_tool._signals: no KeyboardInterrupt traceback from a starting worker
                 return mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(static,))
         finally:
             for k, v in saved.items():
