@@ -32,7 +32,7 @@ def main(argv=None):
     ap.add_argument("--model", default=str(ROOT / "models" / "default"))
     ap.add_argument("--resolution", type=int, default=1024)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--chunk", type=int, default=16384)
+    ap.add_argument("--chunk", type=int, default=8192)
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "recon"

@@ -6,7 +6,7 @@ materials, report.json) atomically.  The CLI command ``svbrdf-tool
 reconstruct`` calls the latter.
 
 Memory is bounded by the chunk: decoded lumitexels exist for one chunk of
-texels at a time (``chunk`` rows x 12,288 LEDs x 4 bytes, 0.8 GB at 16,384), the
+texels at a time (``chunk`` rows x 12,288 LEDs x 4 bytes, 0.4 GB at the default 8,192), the
 fitted parameters for all texels (a few floats each).
 
 Thread safety: one call per thread is safe; each call opens its own inference
@@ -44,7 +44,7 @@ class ReconstructConfig:
 
     resolution: int = 1024
     """Texture resolution R (texels per side)."""
-    chunk: int = 16384
+    chunk: int = 8192
     """Texels per inference/fitting chunk (a multiple of :data:`CHUNK_QUANTUM`); bounds memory."""
     workers: int = 2
     """Fitting processes (one thread each)."""
@@ -206,7 +206,7 @@ def reconstruct(
     model=None,
     resolution: int = 1024,
     patterns=None,
-    chunk: int = 16384,
+    chunk: int = 8192,
     workers: int = 2,
     threads: int = 2,
     progress: bool = True,

@@ -17,7 +17,7 @@ import click
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True)
 @click.option("--address", default=None, help="Ray cluster address (HOST:PORT); default: a local Ray instance.")
 @click.option("--resolution", default=1024, show_default=True, type=click.IntRange(8, 8192))
-@click.option("--chunk", default=16384, show_default=True, type=click.IntRange(1), help="Texels per chunk (rounded down to a multiple of 256).")
+@click.option("--chunk", default=8192, show_default=True, type=click.IntRange(1), help="Texels per chunk (rounded down to a multiple of 256).")
 @click.option("--json", "json_out", is_flag=True, help="Print the summary as JSON instead of a table.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def command(scans, out_root, model, jobs, workers, executor, address, resolution, chunk, json_out, quiet):

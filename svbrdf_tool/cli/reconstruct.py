@@ -12,7 +12,7 @@ import click
 @click.option("--patterns", type=click.Path(path_type=str), help="Patterns .npy; its hash must match the scan and the model.")
 @click.option("--model", type=click.Path(path_type=str), help="Model package folder (default: models/default or $SVBRDF_TOOL_MODEL).")
 @click.option("--resolution", default=1024, show_default=True, type=click.IntRange(8, 8192), help="Texels per side.")
-@click.option("--chunk", default=16384, show_default=True, type=click.IntRange(1), help="Texels per chunk (bounds memory; rounded down to a multiple of 256).")
+@click.option("--chunk", default=8192, show_default=True, type=click.IntRange(1), help="Texels per chunk (bounds memory; rounded down to a multiple of 256).")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(1, 256), help="Fitting processes.")
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(1, 256), help="Inference threads.")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
