@@ -312,6 +312,19 @@ def _latent_transform(g: _Graph, z, w, specular_leds: bool):
     return diffuse, spec
 
 
+def _normalise(g: "_Graph", w):
+    """Input normalisation of the contract (step 1): ``x`` and the row count ``N1`` [1]."""
+    v = g.op("Mul", [g.op("Relu", [INPUT_MEASUREMENTS]), g.const("in_scale", w["in_scale"])], "scaled")
+    x = g.op("Div", [g.op("Sub", [_log1p(g, v), g.const("in_mean", w["in_mean"])]), g.const("in_std", w["in_std"])],
+             "x_meas")
+    if w["use_position"]:
+        pos = g.op("Div", [INPUT_POSITION, g.const("pos_scale_mm", np.float32(w["pos_scale_mm"]))], "x_pos")
+        x = g.op("Concat", [x, pos], "x", axis=1)
+    N1 = g.op("Slice", [g.op("Shape", [INPUT_MEASUREMENTS]), g.const("s0", np.array([0], np.int64)),
+                        g.const("s1", np.array([1], np.int64))], "N1")
+    return x, N1
+
+
 def build_model(weights: dict, metadata: dict | None = None, specular_leds: bool = True,
                 graph_name: str = "svbrdf_capture_net") -> onnx.ModelProto:
     """The single-graph model of docs/model-contract.md.
@@ -336,14 +349,7 @@ def build_model(weights: dict, metadata: dict | None = None, specular_leds: bool
         g.const(INPUT_SPECULAR_LEDS, np.zeros(0, np.int64))  # the default: all LEDs
 
     # 1. normalisation
-    v = g.op("Mul", [g.op("Relu", [INPUT_MEASUREMENTS]), g.const("in_scale", w["in_scale"])], "scaled")
-    x = g.op("Div", [g.op("Sub", [_log1p(g, v), g.const("in_mean", w["in_mean"])]), g.const("in_std", w["in_std"])],
-             "x_meas")
-    if w["use_position"]:
-        pos = g.op("Div", [INPUT_POSITION, g.const("pos_scale_mm", np.float32(w["pos_scale_mm"]))], "x_pos")
-        x = g.op("Concat", [x, pos], "x", axis=1)
-    N1 = g.op("Slice", [g.op("Shape", [INPUT_MEASUREMENTS]), g.const("s0", np.array([0], np.int64)),
-                        g.const("s1", np.array([1], np.int64))], "N1")
+    x, N1 = _normalise(g, w)
     # 2. gating, 3. routed decoder bank, 4. latent transform
     expert, gate = _gating(g, x, w, N1)
     z = _decoder_bank(g, x, expert, w, N1)

@@ -21,8 +21,8 @@ from __future__ import annotations
 import numpy as np
 from onnx import TensorProto, helper
 
-from .graph import (INPUT_MEASUREMENTS, INPUT_POSITION, IR_VERSION, OPSET, OUTPUTS, _decoder_bank, _gating,
-                    _Graph, _latent_transform, _log1p, _mlp, _specular, check_weights)
+from .graph import (_normalise, INPUT_MEASUREMENTS, INPUT_POSITION, IR_VERSION, OPSET, OUTPUTS, _decoder_bank, _gating,
+                    _Graph, _latent_transform, _mlp, _specular, check_weights)
 
 
 def flop_counts(weights: dict) -> dict:
@@ -45,16 +45,6 @@ def _model(g: _Graph, name, inputs, outputs):
     return m
 
 
-def _normalise(g: _Graph, w):
-    v = g.op("Mul", [g.op("Relu", [INPUT_MEASUREMENTS]), g.const("in_scale", w["in_scale"])], "scaled")
-    x = g.op("Div", [g.op("Sub", [_log1p(g, v), g.const("in_mean", w["in_mean"])]), g.const("in_std", w["in_std"])],
-             "x_meas")
-    if w["use_position"]:
-        pos = g.op("Div", [INPUT_POSITION, g.const("pos_scale_mm", np.float32(w["pos_scale_mm"]))], "x_pos")
-        x = g.op("Concat", [x, pos], "x", axis=1)
-    N1 = g.op("Slice", [g.op("Shape", [INPUT_MEASUREMENTS]), g.const("s0", np.array([0], np.int64)),
-                        g.const("s1", np.array([1], np.int64))], "N1")
-    return x, N1
 
 
 def _inputs(w):
