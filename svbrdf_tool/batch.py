@@ -24,7 +24,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from ._signals import sigint_blocked
+from ._pools import sigint_blocked
 from .errors import InputError, SvbrdfError
 
 SUMMARY_FILE = "batch-summary.json"
@@ -188,7 +188,7 @@ def batch(
         pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_worker_init)
         try:
-            with sigint_blocked():  # workers start in submit(); see svbrdf_tool._signals
+            with sigint_blocked():  # workers start in submit(); see svbrdf_tool._pools
                 futures = {pool.submit(_run_one, scans[i], outs[i], kwargs): i for i in todo}
             for f in as_completed(futures):
                 i = futures[f]

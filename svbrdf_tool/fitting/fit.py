@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import atexit
 import hashlib
-import os
 import threading
 import weakref
 from collections import OrderedDict
@@ -45,7 +44,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .._signals import sigint_blocked
+from .._pools import sigint_blocked, single_threaded_children
 from ..errors import InputError
 from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
 from ..physics.lumitexel import Rig
@@ -63,8 +62,6 @@ INIT_FALLBACK = 4  #: the closed-form initialisation was rejected; LM started fr
 NOT_CONVERGED = 8  #: the last LM stage stopped while its steps still lowered the cost by > 0.1 %
 NO_SIGNAL = 16  #: neither lumitexel carries a signal (or the camera is below the surface)
 
-_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
-_ENV_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -510,20 +507,8 @@ def _digest(a) -> str:
 def _spawn_pool(workers: int, static: FitContext):
     import multiprocessing as mp
 
-    with _ENV_LOCK:  # the children read the thread counts from the environment at start
-        saved = {k: os.environ.get(k) for k in _THREAD_ENV}
-        try:
-            for k in _THREAD_ENV:
-                os.environ[k] = "1"
-            with sigint_blocked():  # see svbrdf_tool._signals: no KeyboardInterrupt traceback from a starting worker
-                return mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(static,))
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
-
+    with single_threaded_children(), sigint_blocked():  # see svbrdf_tool._pools
+        return mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(static,))
 
 def _pool_for(workers: int, ctx: FitContext):
     """``(pool, shared)``: a process pool for ``ctx`` (its interpolation table travels with each task).

@@ -30,11 +30,11 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .._pools import single_threaded_children
 from ..device import Device
 from ..errors import MismatchError
 from ..physics import Rig, lumitexel_basis
@@ -262,7 +262,6 @@ def shade(rig: Rig, weights: np.ndarray, pts: SurfacePoints) -> np.ndarray:
 
 # --------------------------------------------------------------- execution
 _WORKER: dict = {}
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
 def _init_worker(rig, weights):
@@ -275,21 +274,6 @@ def _init_worker(rig, weights):
 
 def _shade_chunk(pts: SurfacePoints) -> np.ndarray:
     return shade(_WORKER["rig"], _WORKER["weights"], pts)
-
-
-@contextmanager
-def _single_threaded_children():
-    """Children spawned inside inherit one-thread BLAS/OpenMP settings (restored afterwards)."""
-    old = {k: os.environ.get(k) for k in _THREAD_VARS}
-    os.environ.update({k: "1" for k in _THREAD_VARS})
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def shade_points(
@@ -327,7 +311,7 @@ def shade_points(
             return out
         import multiprocessing as mp
 
-        with _single_threaded_children():  # spawned on demand while submitting: keep the settings meanwhile
+        with single_threaded_children():  # spawned on demand while submitting: keep the settings meanwhile
             ex = ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn"),
                                      initializer=_init_worker, initargs=(rig, weights))
             try:
