@@ -7,9 +7,10 @@ channel c is linear in that channel's albedos (DESIGN.md section 3)::
     a_kc = sum_l P_kl (I_lc / I_l) D_l,   b_kc = sum_l P_kl (I_lc / I_l) S_l
 
 with ``D_l, S_l`` the unit-albedo diffuse and specular lumitexels of the shared
-physics on all L LEDs (:func:`svbrdf_tool.fitting.forward.full_basis`, equal to
-:func:`svbrdf_tool.physics.lumitexel_basis`; it carries the gray LED intensity
-``I_l``) and ``I_lc`` the LED's intensity in channel c.  Each channel
+physics on all L LEDs (equal to :func:`svbrdf_tool.physics.lumitexel_basis`; they
+carry the gray LED intensity ``I_l``) and ``I_lc`` the LED's intensity in channel
+c.  ``a`` and ``b`` come straight from :func:`svbrdf_tool.fitting.patterned.pattern_basis`
+with the weights ``P_kl (I_lc / I_l)`` (the lumitexels are never formed).  Each channel
 is a 2-unknown least-squares problem under bounds ``0 <= rho <= hi``; its exact
 solution is found by enumerating the active sets: the unconstrained minimum if
 it is feasible, else the best of the four edge minima (each the clipped 1-D
@@ -22,7 +23,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..physics.lumitexel import Rig
-from .forward import full_basis, orthonormal_frame
+from .forward import orthonormal_frame
+from .patterned import pattern_basis
 
 
 def box_lsq_2(H, g, lo, hi):
@@ -90,7 +92,7 @@ def rgb_albedo(
     patterns,
     led_intensity_rgb=None,
     upper=(1.0, 10.0),
-    block: int = 8,
+    block: int = 4096,
 ):
     """Per-channel ``rho_d`` and ``rho_s`` (each (N, 3)) by bounded least squares against the measurements.
 
@@ -102,7 +104,8 @@ def rgb_albedo(
     patterns : (K, L) pattern values in [0, 1]
     led_intensity_rgb : (L, 3) or None; None means every channel has the gray intensity
     upper : upper bounds of (rho_d, rho_s); ``None`` entries mean unbounded
-    block : texels per block of the per-LED work
+    block : texels per call of :func:`~svbrdf_tool.fitting.patterned.pattern_basis` (bounds the (block, 3, K) arrays;
+        the per-LED work runs in its own cache-sized blocks)
 
     Returns
     -------
@@ -110,8 +113,8 @@ def rgb_albedo(
     the K patterns, relative to the RMS of its measurements (0 for dark channels).
     """
     N = positions_mm.shape[0]
-    P = np.asarray(patterns)
-    dtype = np.float32
+    P = np.asarray(patterns, np.float64)
+    K = P.shape[0]
     if led_intensity_rgb is None:
         ratio = None
     else:
@@ -119,23 +122,24 @@ def rgb_albedo(
         ratio = (np.asarray(led_intensity_rgb, np.float64) / np.where(gray > 0, gray, 1.0)[:, None]).T  # (3, L)
         if np.allclose(ratio, 1.0):
             ratio = None
+    # weights (L, J): the patterns, or per channel the patterns times the channel's intensity ratio (column c K + k)
+    weights = P.T if ratio is None else np.concatenate([P.T * ratio[c][:, None] for c in range(3)], axis=1)
     lo = np.zeros(2)
     hi = np.array([np.inf if u is None else float(u) for u in upper])
     rho_d = np.zeros((N, 3))
     rho_s = np.zeros((N, 3))
     resid = np.zeros((N, 3))
-    PT = P.T.astype(dtype)
     for s in range(0, N, block):
         sl = slice(s, min(s + block, N))
         frame = orthonormal_frame(np.asarray(normal[sl], np.float64), np.asarray(tangent[sl], np.float64))
-        dif, spe = full_basis(rig, np.asarray(positions_mm[sl], np.float64), frame, np.asarray(ax[sl]), np.asarray(ay[sl]))
+        a, b = pattern_basis(rig, np.asarray(positions_mm[sl], np.float64), frame, np.asarray(ax[sl]), np.asarray(ay[sl]),
+                             weights)
+        n = a.shape[0]
         if ratio is None:
-            a = np.repeat((dif @ PT)[:, None, :], 3, axis=1).astype(np.float64)  # (B, 3, K)
-            b = np.repeat((spe @ PT)[:, None, :], 3, axis=1).astype(np.float64)
+            a = np.repeat(a[:, None, :], 3, axis=1)  # (B, 3, K)
+            b = np.repeat(b[:, None, :], 3, axis=1)
         else:
-            r = ratio.astype(dtype)
-            a = np.stack([(dif * r[c]) @ PT for c in range(3)], 1).astype(np.float64)
-            b = np.stack([(spe * r[c]) @ PT for c in range(3)], 1).astype(np.float64)
+            a, b = a.reshape(n, 3, K), b.reshape(n, 3, K)
         meas = np.asarray(measurements_rgb[sl], np.float64).transpose(0, 2, 1)  # (B, 3, K)
         H = np.stack(
             [np.stack([np.sum(a * a, -1), np.sum(a * b, -1)], -1), np.stack([np.sum(a * b, -1), np.sum(b * b, -1)], -1)],
