@@ -108,8 +108,8 @@ def pattern_basis(rig: Rig, positions_mm, frame, ax, ay, weights, block_pairs: i
     if N == 0 or J == 0 or L == 0:
         return A, B
     # duplicate columns (e.g. the three channels of a pattern under gray LEDs) are computed once
-    Wi = W * np.asarray(rig.led_intensity, np.float64)[:, None]
-    Wu, col_of = _unique_columns(Wi.astype(F32))
+    I = np.asarray(rig.led_intensity, np.float64)
+    Wu, col_of = _unique_columns((W if np.all(I == 1.0) else W * I[:, None]).astype(F32))
     X8 = _led_matrix(rig)
 
     # ---- per point: the view, G1(wo), row constants, the rows of the geometry product
@@ -250,9 +250,8 @@ def pattern_basis(rig: Rig, positions_mm, frame, ax, ay, weights, block_pairs: i
 
 def _unique_columns(W: np.ndarray):
     """``(Wu, col_of)``: the distinct columns of ``W`` (L, J) in first-seen order and, per column, its index in ``Wu``."""
+    WT = np.ascontiguousarray(W.T)
     seen: dict = {}
-    col_of = np.empty(W.shape[1], np.int64)
-    for j in range(W.shape[1]):
-        col_of[j] = seen.setdefault(W[:, j].tobytes(), len(seen))
+    col_of = np.array([seen.setdefault(row.tobytes(), len(seen)) for row in WT], np.int64)
     first = np.unique(col_of, return_index=True)[1]
-    return np.ascontiguousarray(W[:, first]), col_of
+    return np.ascontiguousarray(WT[first].T), col_of

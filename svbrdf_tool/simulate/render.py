@@ -5,10 +5,12 @@ the pixel centre (:meth:`Camera.unproject_rays`, lens distortion included) is
 intersected with the sample plane z = 0; pixels whose hit lies outside the
 sample region (or on a masked texel) stay black.  The maps are looked up
 bilinearly at the hit (texel centres of DESIGN.md section 2:
-``x = -W/2 + (j + 0.5) W/R``, ``y = H/2 - (i + 0.5) H/R``), and the shared
-physics (:func:`svbrdf_tool.physics.lumitexel_basis`, numpy float32) gives the
-unit diffuse and specular lumitexels at the hit, seen from the camera centre.
-Per pattern ``k`` and colour channel ``c``::
+``x = -W/2 + (j + 0.5) W/R``, ``y = H/2 - (i + 0.5) H/R``), and the unit
+diffuse and specular lumitexels at the hit, seen from the camera centre (the
+values of the shared :func:`svbrdf_tool.physics.lumitexel_basis`), are summed
+against the pattern weights by :func:`svbrdf_tool.fitting.patterned.pattern_basis`
+(float32 per LED, without forming the lumitexels).  Per pattern ``k`` and
+colour channel ``c``::
 
     B_kc = sum_l P_k(l) I_lc (rho_d,c diffuse_l + rho_s,c specular_l)
 
@@ -22,8 +24,9 @@ texel's before blending (``t`` and ``-t`` are the same anisotropic lobe);
 normals and tangents are re-normalised (and re-orthogonalised) by the physics.
 
 Work is streamed in chunks of pixels (default 256 pixels x all LEDs), so
-memory is bounded by the chunk; with ``workers > 1`` a process pool (one
-thread each) renders chunks in parallel.
+memory is bounded by the chunk (the kernel's work arrays are ~3 MB whatever
+the chunk); with ``workers > 1`` a process pool (one thread each) renders
+chunks in parallel.
 """
 
 from __future__ import annotations
@@ -37,14 +40,14 @@ import numpy as np
 from .._pools import single_threaded_children
 from ..device import Device
 from ..errors import MismatchError
-from ..physics import Rig, lumitexel_basis
+from ..fitting.patterned import pattern_basis
+from ..physics import Rig, shading_frame
 from ..progress import Progress
 from ..svbrdf import SVBRDF
 
-#: Pixels (or texels) per chunk, the unit of work of a process (physics runs in cache-sized blocks inside).
+#: Pixels (or texels) per chunk, the unit of work of a process (the kernel runs in cache-sized blocks inside;
+#: 256 pixels x 12,288 LEDs runs at ~94 % of the kernel's large-chunk speed here).
 DEFAULT_CHUNK = 256
-#: (point, LED) pairs per physics call inside a chunk: ~1.5 MB per (n, L, 3) float32 temporary.
-BLOCK_PAIRS = 1 << 17
 #: Relative tolerance on the SVBRDF's sample size against the device's.
 SAMPLE_SIZE_RTOL = 1e-4
 
@@ -241,22 +244,15 @@ def subset_rig(rig: Rig, leds: np.ndarray) -> Rig:
 def shade(rig: Rig, weights: np.ndarray, pts: SurfacePoints) -> np.ndarray:
     """RGB measurements (N, K, 3) float32 of surface points under the weighted patterns (device units).
 
-    The physics runs on blocks of about :data:`BLOCK_PAIRS` (point, LED) pairs,
-    so its (n, L, 3) float32 temporaries stay in the CPU cache (measured here ~2x
-    faster than 256 points x 12,288 LEDs at once).
+    ``weights`` (L, K*3) from :func:`pattern_weights`; the shading frame is the
+    shared :func:`~svbrdf_tool.physics.shading_frame` of the (re-normalised)
+    normal and tangent, in float64.
     """
     n = len(pts)
     k = weights.shape[1] // 3
-    diffuse = np.empty((n, rig.n_leds), np.float32)
-    specular = np.empty((n, rig.n_leds), np.float32)
-    step = max(1, BLOCK_PAIRS // max(rig.n_leds, 1))
-    for s0 in range(0, n, step):
-        b = pts.take(slice(s0, s0 + step))
-        diffuse[s0 : s0 + step], specular[s0 : s0 + step] = lumitexel_basis(
-            rig, b.positions_mm, b.normal, b.tangent, b.ax, b.ay)
-    # one matrix product per chunk (many small BLAS calls are slow when its threads contend)
-    d = (diffuse @ weights).reshape(n, k, 3)
-    sp = (specular @ weights).reshape(n, k, 3)
+    t, b, nrm = shading_frame(np.asarray(pts.normal, np.float64), np.asarray(pts.tangent, np.float64))
+    d, sp = pattern_basis(rig, pts.positions_mm, np.stack([t, b, nrm], -1), pts.ax, pts.ay, weights)
+    d, sp = d.reshape(n, k, 3), sp.reshape(n, k, 3)
     return (pts.rho_d[:, None, :] * d + pts.rho_s[:, None, :] * sp).astype(np.float32)
 
 
