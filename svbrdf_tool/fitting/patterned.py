@@ -23,8 +23,8 @@ rewritten (exactly, not approximated) so that each (point, LED) pair costs few
 operations:
 
 - the local coordinates of ``d = x_l - x_p`` (``t.d, b.d, n.d``), ``wo.d / 2``
-  and ``n_l.x_p - n_l.x_l`` (so ``cos_led = max(., 0) / r``) come from one small
-  matrix product per block: ``[v, -v.x_p] @ [x_l; 1]`` and ``[x_p, -1] @ [n_l; n_l.x_l]``;
+  and ``n_l.x_p - n_l.x_l`` (so ``cos_led = max(., 0) / r``) come from two small
+  matrix products per block: ``[v, -v.x_p] @ [x_l; 1]`` and ``[x_p, -1] @ [n_l; n_l.x_l]``;
 - ``wi.wo = (wo.d) / r``, ``wi.h = sqrt((1 + wi.wo) / 2)`` and ``|wi + wo|^2 =
   2 (1 + wi.wo)`` (no half vector is normalised), so with
   ``E = (wi_x + wo_x)^2/ax^2 + (wi_y + wo_y)^2/ay^2 + (wi_z + wo_z)^2`` and
@@ -32,8 +32,9 @@ operations:
 - ``G1(wi) = 2 d_z / (d_z + sqrt(ax^2 d_x^2 + ay^2 d_y^2 + d_z^2))`` on the
   unnormalised local ``d`` (G1 is scale invariant), 0 where ``n.wi <= 0``;
 - per point (row) constants ``1e6 / pi``, ``1e6 8 (1 - F0) G1(wo) / (pi ax ay wo_z)``
-  and the camera mask ``n.wo > 0`` multiply the (N, J) results, and ``I_l``
-  is folded into ``W``;
+  and the camera mask ``n.wo > 0`` multiply the (N, J) results, ``I_l``
+  is folded into ``W``, and equal columns of ``W`` (the three channels of a
+  pattern under gray LEDs) are summed once;
 - ``Psi`` (``rig.angular_cos/angular_value``, ``np.interp``) multiplies
   ``cos_led / r^2`` when the rig has a table.
 
@@ -47,7 +48,12 @@ before its square root (rounding where ``wi = -wo``, a pair below the surface);
 Precision: per-pair work in float32 (as ``full_basis``); the products over the
 LEDs accumulate per LED block in float32 (BLAS) and across blocks in float64.
 Outputs are float64.  The pairs run in blocks of about ``block_pairs``
-(points x LEDs) whose ~12 float32 work arrays stay in the L2 cache.
+(points x LEDs; 64 k measured fastest here: the ~14 float32 work arrays, 3.5 MB,
+sit in L3, and smaller blocks pay more of numpy's per-call overhead).
+
+Speed (``benchmarks/bench_kernel.py``, one thread, 12,288 LEDs, 12 patterns x RGB):
+~63 M pairs/s with gray LEDs, ~41 M with coloured ones; ``lumitexel_basis @ W``
+~9 M, ``full_basis @ W`` ~20 M.
 """
 
 from __future__ import annotations
