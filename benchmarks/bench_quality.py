@@ -15,6 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
+import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -69,7 +73,6 @@ def main(argv=None):
 
     from svbrdf_tool.compare import compare
     from svbrdf_tool.device import load_device
-    from svbrdf_tool.reconstruct import reconstruct_to_folder
     from svbrdf_tool.relight import validate
     from svbrdf_tool.simulate import simulate
     from svbrdf_tool.svbrdf import SVBRDF
@@ -86,13 +89,23 @@ def main(argv=None):
                  seed=0, progress=False)
         t1 = time.perf_counter()
         recon = out / f"{mat}-recon"
-        reconstruct_to_folder(scan, recon, model=args.model, resolution=args.resolution, progress=False, materials=False)
+        if recon.exists():
+            shutil.rmtree(recon)
+        # in a child process, so that its peak memory is measured (ru_maxrss of the largest child so far)
+        subprocess.run([sys.executable, "-m", "svbrdf_tool.cli", "reconstruct", str(scan), "-o", str(recon), "--model",
+                        args.model, "--resolution", str(args.resolution), "--no-materials", "-q"], check=True,
+                       stdout=subprocess.DEVNULL)
         t2 = time.perf_counter()
+        stages = json.loads((recon / "report.json").read_text())["timings_s"]
+        peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         err = compare(SVBRDF.load(recon), SVBRDF.load(scan / "gt"))
         val = validate(recon, scan, holdout=0, output=out / f"{mat}-validation.png", progress=False)
         orc = oracle_fit(SVBRDF.load(scan / "gt"), device, args.oracle_texels)
         row = {"material": mat, "network": err, "oracle_fit": orc, "relit_holdout": {"ssim": val["ssim"], "psnr_db": val["psnr_db"]},
-               "seconds": {"simulate": round(t1 - t0, 1), "reconstruct": round(t2 - t1, 1)}}
+               "seconds": {"simulate": round(t1 - t0, 1), "reconstruct": round(t2 - t1, 1),
+                           **{k: round(stages.get(k, 0.0), 1) for k in ("ingest", "inference", "fitting", "total")}},
+               "valid_texels": json.loads((recon / "report.json").read_text())["statistics"]["valid_texels"],
+               "peak_rss_mb_largest_child": round(peak_mb)}
         rows.append(row)
         print(json.dumps(row), flush=True)
         (out / "quality.json").write_text(json.dumps(rows, indent=1))
@@ -128,7 +141,16 @@ def write_doc(rows, args, path: Path):
                 f"{f(e['alpha_rel'], 'median', 100, 1)} % / {f(e['alpha_rel'], 'p90', 100, 1)} % | "
                 f"{f(e['rho_d_abs'], 'median', 1, 3)} | {f(e['rho_s_rel'], 'median', 100, 1)} % | {relit} |"
             )
-    lines += ["", "Validation figures (photo | ours | error) of the held-out pattern: `<material>-validation.png` in the output folder.", ""]
+    lines += ["", "Validation figures (photo | ours | error) of the held-out pattern: `<material>-validation.png` in the output folder.", "",
+              "Time per material (`svbrdf-tool reconstruct` in a child process, default settings: chunk 8,192, 2 fitting "
+              "workers, 2 inference threads; peak RSS = the largest process so far):", "",
+              "| material | texels | simulate s | reconstruct wall s | ingest s | inference s | fitting s | peak RSS MB |",
+              "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        t = r["seconds"]
+        lines.append(f"| {r['material']} | {r['valid_texels']:,} | {t['simulate']:.0f} | {t['reconstruct']:.0f} | "
+                     f"{t['ingest']:.1f} | {t['inference']:.0f} | {t['fitting']:.0f} | {r['peak_rss_mb_largest_child']:,} |")
+    lines.append("")
     path.write_text("\n".join(lines))
 
 
