@@ -50,6 +50,8 @@ class ReconstructConfig:
     """Fitting processes (one thread each)."""
     threads: int = 2
     """ONNX Runtime intra-op threads."""
+    sparse: bool = False
+    """Decode the specular lumitexel only on the LEDs a restricted fit reads (:mod:`.inference.sparse`)."""
 
 
 @dataclass
@@ -138,12 +140,18 @@ class ChunkProcessor:
     keep one per worker (a Ray actor, a thread) and feed it chunks.
     """
 
-    def __init__(self, net, rig, patterns, n_experts: int, workers: int = 1, led_intensity_rgb=None):
+    def __init__(self, net, rig, patterns, n_experts: int, workers: int = 1, led_intensity_rgb=None,
+                 sparse: bool = False):
+        from .inference.sparse import plan_for, sparse_supported
+
         self.net, self.rig, self.patterns = net, rig, np.asarray(patterns, np.float32)
         self.n_experts, self.workers = int(n_experts), int(workers)
         self.led_intensity_rgb = None if led_intensity_rgb is None else np.asarray(led_intensity_rgb, np.float32)
+        self.plan = None
+        if sparse and rig is not None and sparse_supported(net, rig.n_leds):
+            self.plan = plan_for(rig)
 
-    def infer(self, gray, positions_mm) -> dict:
+    def infer(self, gray, positions_mm, specular_leds=None) -> dict:
         """The network's outputs for one chunk, each row independent of the chunk's other rows.
 
         ONNX Runtime's CPU matrix kernels give the same values for a row in any batch
@@ -152,7 +160,8 @@ class ChunkProcessor:
         expert's batch, or alone in the chunk, is therefore computed again as a pair
         with itself, so the maps do not depend on how the texels were chunked.
         """
-        run = lambda g, p: self.net.run(g, positions_mm=p, chunk=max(len(g), 1), progress=False)
+        run = lambda g, p: self.net.run(g, positions_mm=p, chunk=max(len(g), 1), progress=False,
+                                        specular_leds=specular_leds)
         out = run(gray, positions_mm)
         e = out["expert"].astype(np.int64)
         if e.size and (e.min() < 0 or e.max() >= self.n_experts):  # a broken graph: refuse before bincount
@@ -168,23 +177,72 @@ class ChunkProcessor:
                     v[lone] = again[k][::2]
         return out
 
+    def infer_sparse(self, gray, positions_mm) -> tuple[dict, np.ndarray, dict]:
+        """The network's outputs with the specular lumitexel on the LEDs the fit reads (:mod:`.inference.sparse`).
+
+        Returns ``(outputs, sample, stats)``: ``outputs`` as :meth:`infer` (specular
+        0 outside each block's LED set), ``sample`` the rows evaluated on all LEDs
+        for the gating picture (the first texel of each expert in each block), and
+        ``stats`` (``leds``: summed LED-set sizes over blocks, ``blocks``,
+        ``full_rows``: texels recomputed on all LEDs).
+        """
+        from .inference.sparse import BLOCK, PROBE_STRIDE
+
+        plan = self.plan
+        gray = np.asarray(gray)
+        N = gray.shape[0]
+        pos = None if positions_mm is None else np.asarray(positions_mm)
+        take = lambda rows: None if pos is None else pos[rows]
+        probes = np.arange(0, N, PROBE_STRIDE)
+        coarse_peak = plan.coarse[np.argmax(self.infer(gray[probes], take(probes), plan.coarse)["specular"], axis=1)]
+        out = {"diffuse": np.empty((N, self.net.n_groups), np.float32),
+               "specular": np.zeros((N, plan.n_leds), np.float32),
+               "expert": np.empty(N, np.int64), "gate": np.empty(N, np.float32)}
+        redo, sample = [], []
+        stats = {"leds": 0, "blocks": 0, "full_rows": 0}
+        for b0 in range(0, N, BLOCK):
+            rows = np.arange(b0, min(b0 + BLOCK, N))
+            leds = plan.block_leds(coarse_peak[(probes >= b0) & (probes < rows[-1] + 1)])
+            res = self.infer(gray[rows], take(rows), leds)
+            for k in ("diffuse", "expert", "gate"):
+                out[k][rows] = res[k]
+            out["specular"][b0:rows[-1] + 1, leds] = res["specular"]
+            firsts = np.unique(res["expert"], return_index=True)[1]
+            sample.append(rows[firsts])
+            redo.append(rows[np.union1d(plan.misses(leds, res["specular"]), firsts)])
+            stats["leds"] += int(leds.size)
+            stats["blocks"] += 1
+        redo = np.concatenate(redo)
+        if redo.size:
+            full = self.infer(gray[redo], take(redo))["specular"]
+            out["specular"][redo] = full
+        stats["full_rows"] = int(redo.size)
+        return out, np.concatenate(sample), stats
+
     def __call__(self, gray, positions_mm, rgb) -> dict:
-        from .fitting import fit_lumitexels
+        from .fitting import FitConfig, fit_lumitexels
 
         t0 = time.perf_counter()
-        out = self.infer(gray, positions_mm)
+        if self.plan is not None:
+            out, sample, sparse_stats = self.infer_sparse(gray, positions_mm)
+        else:
+            out, sample, sparse_stats = self.infer(gray, positions_mm), None, None
         t1 = time.perf_counter()
         e = out["expert"].astype(np.int64)
         counts = np.bincount(e, minlength=self.n_experts)
+        # per-expert lumitexel sums for the gating picture: all texels, or the sample evaluated on all LEDs
+        picked = np.arange(e.size) if sample is None else np.sort(sample)
+        lum_counts = np.bincount(e[picked], minlength=self.n_experts)
         lum_sum = np.zeros((self.n_experts, out["specular"].shape[1]), np.float64)
-        order = np.argsort(e, kind="stable")  # per-expert lumitexel sums for the gating picture
+        order = picked[np.argsort(e[picked], kind="stable")]
         bounds = np.searchsorted(e[order], np.arange(self.n_experts + 1))
         for k in range(self.n_experts):
             rows = order[bounds[k]:bounds[k + 1]]
             if rows.size:
                 lum_sum[k] = out["specular"][rows].sum(axis=0, dtype=np.float64)
+        config = None if self.plan is None else FitConfig(candidates="coarse-window")  # the LEDs decoded
         fit = fit_lumitexels(self.rig, positions_mm, out["diffuse"], out["specular"], rgb, self.patterns,
-                             workers=self.workers, led_intensity_rgb=self.led_intensity_rgb)
+                             workers=self.workers, led_intensity_rgb=self.led_intensity_rgb, config=config)
         t2 = time.perf_counter()
         cost = getattr(fit, "cost", None)
         normal, tangent, n_clamped = limit_normals(fit.normal, fit.tangent)
@@ -196,7 +254,8 @@ class ChunkProcessor:
             "rho_d": fit.rho_d_rgb, "rho_s": fit.rho_s_rgb,
             "expert": e.astype(np.int32), "gate": out["gate"],
             "cost": np.zeros(len(gray), np.float32) if cost is None else cost,
-            "counts": counts, "lum_sum": lum_sum,
+            "counts": counts, "lum_sum": lum_sum, "lum_counts": lum_counts,
+            "sparse": sparse_stats,
             "timings": {"inference": t1 - t0, "fitting": t2 - t1},
         }
 
@@ -209,6 +268,7 @@ def reconstruct(
     chunk: int = 8192,
     workers: int = 2,
     threads: int = 2,
+    sparse: bool = False,
     progress: bool = True,
     executor: str = "local",
     address: str | None = None,
@@ -232,6 +292,12 @@ def reconstruct(
         Texels per chunk (rounded down to a multiple of :data:`CHUNK_QUANTUM`, at
         least one), fitting processes, inference threads.  The maps do not depend
         on any of them, nor on ``executor`` (byte-identical).
+    sparse : bool
+        Decode the network's specular lumitexel only on the LEDs that a fit with
+        restricted spread candidates reads (``FitConfig(candidates="coarse-window")``),
+        per block of 256 texels (:mod:`svbrdf_tool.inference.sparse`): 1.9-2.8x
+        faster inference at 1024² on lightstage-12288, somewhat less accurate
+        normals with the shipped model (docs/performance.md).  Default: every LED.
     executor : "local" or "ray"
         ``ray`` processes the chunks on Ray actors (:mod:`svbrdf_tool.dist`),
         connecting to ``address`` or starting a local instance.
@@ -250,7 +316,7 @@ def reconstruct(
     if chunk < 1 or workers < 1 or threads < 1:
         raise InputError("chunk, workers and threads must be >= 1")
     cfg = ReconstructConfig(resolution=int(resolution), chunk=aligned_chunk(chunk), workers=int(workers),
-                            threads=int(threads))
+                            threads=int(threads), sparse=bool(sparse))
     timer = Timer()
     t_all = time.perf_counter()
 
@@ -291,6 +357,8 @@ def reconstruct(
     cost = np.zeros(R * R, np.float32)
     lum_sum = np.zeros((n_experts, device.n_leds), np.float64)
     counts = np.zeros(n_experts, np.int64)
+    lum_counts = np.zeros(n_experts, np.int64)
+    sparse_stats = {"leds": 0, "blocks": 0, "full_rows": 0}
     status_counts = np.zeros(32, np.int64)
     normals_clamped = 0
 
@@ -300,13 +368,14 @@ def reconstruct(
     slices = [slice(s, min(s + cfg.chunk, n_valid)) for s in range(0, n_valid, cfg.chunk)]
     if executor == "local":
         processor = ChunkProcessor(net, rig, patterns_arr, n_experts, workers=cfg.workers,
-                                   led_intensity_rgb=device.led_intensity)
+                                   led_intensity_rgb=device.led_intensity, sparse=cfg.sparse)
         results = (processor(gray[sl], positions[sl], rgb[sl]) for sl in slices)
     elif executor == "ray":
         from .dist import run_chunks
 
         chunks = ((gray[sl], positions[sl], rgb[sl]) for sl in slices)
-        results = run_chunks(model_dir, device, patterns_arr, n_experts, chunks, address=address, threads=1)
+        results = run_chunks(model_dir, device, patterns_arr, n_experts, chunks, address=address, threads=1,
+                             sparse=cfg.sparse)
     else:
         raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
     with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar:
@@ -324,6 +393,9 @@ def reconstruct(
             cost[idx] = res["cost"]
             counts += res["counts"]
             lum_sum += res["lum_sum"]
+            lum_counts += res.get("lum_counts", res["counts"])
+            for k, v in (res.get("sparse") or {}).items():
+                sparse_stats[k] += v
             status_counts += res["status_counts"]
             normals_clamped += res["normals_clamped"]
             bar.update(idx.size)
@@ -367,6 +439,10 @@ def reconstruct(
             "fit_cost_median": float(np.median(cost[valid])),
             "fit_status": _status_summary(status_counts),
             "normals_clamped": int(normals_clamped),
+            "sparse_inference": None if not sparse_stats["blocks"] else {
+                "mean_leds_per_block": round(sparse_stats["leds"] / sparse_stats["blocks"], 1),
+                "texels_on_all_leds": int(sparse_stats["full_rows"]),
+            },
         },
         "warnings": list(getattr(meas, "warnings", []))
         + ([f"{normals_clamped} fitted normals were more than {MAX_NORMAL_ANGLE_DEG:g} degrees from +z and were "
@@ -375,7 +451,7 @@ def reconstruct(
     }
     svbrdf.meta = {"report": report}
     if _collect is not None:
-        _collect.update(device=device, lum_sum=lum_sum, counts=counts, n_experts=n_experts)
+        _collect.update(device=device, lum_sum=lum_sum, counts=counts, lum_counts=lum_counts, n_experts=n_experts)
     return svbrdf
 
 
@@ -412,7 +488,7 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True,
         t0 = time.perf_counter()
         write_gating_pictures(
             tmp / "viz", collect["device"], svbrdf.expert, svbrdf.gate, svbrdf.mask,
-            collect["n_experts"], collect["lum_sum"], collect["counts"],
+            collect["n_experts"], collect["lum_sum"], collect["counts"], collect["lum_counts"],
         )
         report["timings_s"]["write_viz"] = round(time.perf_counter() - t0, 4)
         if materials:

@@ -119,13 +119,20 @@ def histogram_picture(gate: np.ndarray, bins: int = 50, width: int = 500, height
     return img, {"bin_edges": edges.tolist(), "counts": counts.tolist()}
 
 
-def write_gating_pictures(out_dir, device, expert, gate, mask, n_experts, expert_lumitexel_sum, expert_counts) -> dict:
-    """Write ``viz/experts.png``, ``viz/expert_lumitexels.png``, ``viz/gate_histogram.png`` and ``viz/gating.json``."""
+def write_gating_pictures(out_dir, device, expert, gate, mask, n_experts, expert_lumitexel_sum, expert_counts,
+                          lumitexel_counts=None) -> dict:
+    """Write ``viz/experts.png``, ``viz/expert_lumitexels.png``, ``viz/gate_histogram.png`` and ``viz/gating.json``.
+
+    ``expert_lumitexel_sum`` (n, L) sums decoded specular lumitexels per expert over
+    ``lumitexel_counts`` texels each (default ``expert_counts``: all of them; a
+    sparse reconstruction sums a sample evaluated on every LED).
+    """
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     write_png8(d / "experts.png", expert_picture(expert, mask, n_experts, gate))
     counts = np.asarray(expert_counts)
-    means = expert_lumitexel_sum / np.maximum(counts, 1)[:, None]
+    summed = counts if lumitexel_counts is None else np.asarray(lumitexel_counts)
+    means = expert_lumitexel_sum / np.maximum(summed, 1)[:, None]
     write_png8(d / "expert_lumitexels.png", lumitexel_grid(device.led_panel_rc, means, counts))
     g = gate[mask]
     img, hist = histogram_picture(g if g.size else np.zeros(1))

@@ -78,6 +78,9 @@ class FitConfig:
     """Subsampled lobe LEDs in the fine stage (a superset of the coarse ones)."""
     tau: float = 1e-3
     """Lobe threshold relative to the texel's brightest specular value (the spread's candidates)."""
+    candidates: str = "all"
+    """Spread candidates: ``"all"`` LEDs, or ``"coarse-window"`` (a coarse subset and a window around
+    the peak, :func:`~.leds.select_leds` ``restrict``; what sparse inference decodes)."""
     eps_rel: float = 1e-3
     """Floor of the log residuals, relative to the texel's brightest selected value."""
     coarse_iterations: int = 6
@@ -233,6 +236,17 @@ def _rig_tables(rig: Rig) -> dict:
     return entry
 
 
+def led_tables(rig: Rig, k: int | None = None) -> LedTables:
+    """The fit's LED selection tables of ``rig`` (cached per rig content), ``k`` core neighbours (default the fine core)."""
+    k = int(k if k is not None else max(FitConfig().k_core_fine, FitConfig().k_core_coarse))
+    with _CACHE_LOCK:
+        entry = _rig_tables(rig)
+        tables = entry["leds"].get(k)
+        if tables is None:
+            tables = entry["leds"][k] = LedTables.build(rig, k)
+    return tables
+
+
 @dataclass
 class FitContext:
     """Per-rig tables shared by all chunks (built once, sent once to each worker).
@@ -329,7 +343,8 @@ def _fit_specular(ctx: FitContext, positions, wo, y_full, n_trial, diffuse_ok, d
     rig = ctx.rig
     N = positions.shape[0]
     coarse, fine = select_leds(
-        y_full, ctx.leds, cfg.k_core_fine, (cfg.k_spread_coarse, cfg.k_spread_fine), cfg.tau
+        y_full, ctx.leds, cfg.k_core_fine, (cfg.k_spread_coarse, cfg.k_spread_fine), cfg.tau,
+        restrict=cfg.candidates == "coarse-window",
     )
     kc = cfg.k_core_coarse
     coarse.index = np.concatenate([coarse.index[:, :kc], coarse.index[:, cfg.k_core_fine :]], 1)
@@ -626,6 +641,8 @@ def fit_lumitexels(
         measurements without patterns.
     """
     cfg = config or FitConfig()
+    if cfg.candidates not in ("all", "coarse-window"):
+        raise InputError(f"FitConfig.candidates must be 'all' or 'coarse-window', got {cfg.candidates!r}")
     positions_mm, diffuse, specular, measurements_rgb, patterns = _check_inputs(
         rig, positions_mm, diffuse, specular, measurements_rgb, patterns
     )

@@ -5,8 +5,8 @@ Per texel, from the specular lumitexel ``y`` (N, L) and ``v = y / max(y)``:
 - the *core*: the brightest LED and its nearest neighbours on the device (by
   3D distance between LEDs, precomputed once per rig), ordered by distance:
   dense samples around the peak, whatever the lobe's width;
-- the *spread*: a random subsample of the other LEDs with ``v > tau`` (the
-  lobe's shoulder and tails), LED ``l`` drawn with probability proportional to
+- the *spread*: a random subsample of the other *candidate* LEDs with ``v > tau``
+  (the lobe's shoulder and tails), LED ``l`` drawn with probability proportional to
   ``sqrt(v_l) - v_l``, about ``k_spread`` of them.  For a GGX lobe
   ``v = (1 + x^2)^-2`` (``x`` the half-vector angle in units of alpha), and the
   Fisher information of one LED about the normal is ``~ x^2 / (1 + x^2)^2 =
@@ -15,6 +15,17 @@ Per texel, from the specular lumitexel ``y`` (N, L) and ``v = y / max(y)``:
   (measured: ~20 % lower normal error at 256 LEDs).
 - :func:`lit_leds`: all LEDs with ``v > tau`` (up to a cap), for the optional
   polishing stage.
+
+With ``restrict`` (``FitConfig(candidates="coarse-window")``) the spread is drawn
+only from a fixed *coarse* subset of the device (``L / 16`` LEDs, a farthest-point
+sample: one every ~37 mm on lightstage-12288) and every LED within
+:data:`WINDOW_SPACINGS` coarse spacings of the peak (74 mm there): dense where the
+lobe is, sparse in its tails.  The LEDs one texel's fit reads are then known from
+its peak alone, so a pipeline need not decode the others
+(:mod:`svbrdf_tool.inference.sparse`).  On synthetic lumitexels the accuracy tests
+pass either way; on the shipped network's decoded lumitexels the far tails help
+(brushed example at 256²: normal median 16.1 instead of 14.9 degrees), which is
+why it is not the default.
 
 Each LED has a fixed pseudo-random priority ``u_l`` in [0, 1); LED ``l`` is
 picked when ``u_l < score_l * k / sum(score)``, so subsets of different sizes
@@ -32,6 +43,54 @@ import numpy as np
 from ..physics.lumitexel import Rig
 
 PRIORITY_SEED = 20240611  # fixed LED priorities: the selection is reproducible
+SELECT_BLOCK_VALUES = 1 << 18
+"""Values of ``y`` per block of rows in :func:`select_leds` (1 MB of float32 per temporary; measured fastest of 16 k - 8 M)."""
+COARSE_FRACTION = 16
+"""The coarse subset holds ``L // COARSE_FRACTION`` LEDs (at least one)."""
+WINDOW_SPACINGS = 2.0
+"""Radius of the dense candidate window around the peak, in mean coarse-LED spacings."""
+
+
+def farthest_point_subset(positions: np.ndarray, n: int) -> np.ndarray:
+    """``n`` indices of a farthest-point sample of ``positions`` (L, 3), deterministic (starts at index 0), sorted."""
+    p = np.asarray(positions, np.float64)
+    L = p.shape[0]
+    n = int(min(max(n, 1), L))
+    chosen = np.empty(n, np.int64)
+    chosen[0] = 0
+    d2 = np.sum((p - p[0]) ** 2, axis=1)
+    for i in range(1, n):
+        j = int(np.argmax(d2))
+        chosen[i] = j
+        np.minimum(d2, np.sum((p - p[j]) ** 2, axis=1), out=d2)
+    return np.sort(chosen)
+
+
+@dataclass(frozen=True)
+class Windows:
+    """For each LED, the LEDs within ``radius_mm`` of it (itself included), as CSR lists."""
+
+    ptr: np.ndarray
+    idx: np.ndarray
+    radius_mm: float
+
+    @classmethod
+    def build(cls, tree, positions: np.ndarray, radius_mm: float) -> "Windows":
+        lists = tree.query_ball_point(positions, radius_mm)
+        lengths = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+        ptr = np.zeros(len(lists) + 1, np.int64)
+        np.cumsum(lengths, out=ptr[1:])
+        idx = np.fromiter((i for x in lists for i in x), np.int32, int(ptr[-1]))
+        return cls(ptr=ptr, idx=idx, radius_mm=float(radius_mm))
+
+    def gather(self, leds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(row, led)`` pairs: every LED of the windows of ``leds`` (M,), ``row`` the position in ``leds``."""
+        leds = np.asarray(leds, np.int64)
+        start, stop = self.ptr[leds], self.ptr[leds + 1]
+        lengths = stop - start
+        row = np.repeat(np.arange(leds.size), lengths)
+        offset = np.arange(row.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+        return row, self.idx[np.repeat(start, lengths) + offset]
 
 
 @dataclass(frozen=True)
@@ -42,21 +101,44 @@ class LedTables:
     ----------
     neighbours : (L, k) int32, for each LED the k nearest LEDs (itself first), by distance in mm
     priority : (L,) float64 in [0, 1), the spread priorities
+    coarse : (C,) int64 sorted, the coarse candidate subset (farthest-point sample)
+    coarse_spacing_mm : mean distance of a coarse LED to its nearest coarse neighbour
+    window : :class:`Windows` of radius ``WINDOW_SPACINGS * coarse_spacing_mm``, the dense candidates
     """
 
     neighbours: np.ndarray
     priority: np.ndarray
+    coarse: np.ndarray
+    coarse_spacing_mm: float
+    window: Windows
+
+    @property
+    def n_leds(self) -> int:
+        return int(self.neighbours.shape[0])
 
     @classmethod
     def build(cls, rig: Rig, k: int) -> "LedTables":
         from scipy.spatial import cKDTree
 
         pos = np.asarray(rig.led_positions_mm, np.float64)
-        k = min(int(k), pos.shape[0])
-        _, nb = cKDTree(pos).query(pos, k=k)
-        nb = np.asarray(nb, np.int32).reshape(pos.shape[0], k)
-        priority = np.random.default_rng(PRIORITY_SEED).random(pos.shape[0])
-        return cls(neighbours=nb, priority=priority)
+        L = pos.shape[0]
+        k = min(int(k), L)
+        tree = cKDTree(pos)
+        _, nb = tree.query(pos, k=k)
+        nb = np.asarray(nb, np.int32).reshape(L, k)
+        priority = np.random.default_rng(PRIORITY_SEED).random(L)
+        coarse = farthest_point_subset(pos, max(1, L // COARSE_FRACTION))
+        spacing = float(np.mean(cKDTree(pos[coarse]).query(pos[coarse], k=2)[0][:, 1])) if coarse.size > 1 else 0.0
+        window = Windows.build(tree, pos, WINDOW_SPACINGS * spacing)
+        return cls(neighbours=nb, priority=priority, coarse=coarse, coarse_spacing_mm=spacing, window=window)
+
+    def candidates(self, peak: np.ndarray) -> np.ndarray:
+        """(N, L) bool: the spread's candidate LEDs of texels whose brightest LED is ``peak`` (N,)."""
+        cand = np.zeros((peak.size, self.n_leds), bool)
+        cand[:, self.coarse] = True
+        row, led = self.window.gather(peak)
+        cand[row, led] = True
+        return cand
 
 
 @dataclass
@@ -83,7 +165,8 @@ def _slots(N, r, c, k, fill):
     return idx, valid, keep
 
 
-def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[int, ...], tau: float):
+def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[int, ...], tau: float,
+                restrict: bool = False):
     """Nested LED subsets per texel, one per entry of ``k_spread``.
 
     Parameters
@@ -93,6 +176,8 @@ def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[i
     k_core : LEDs around the peak (at most ``tables.neighbours.shape[1]``)
     k_spread : target sizes of the spread subsets, ascending (coarse, ..., fine)
     tau : candidate threshold relative to the texel's maximum, e.g. 1e-3
+    restrict : draw the spread only from the coarse subset and the window around the
+        peak (:meth:`LedTables.candidates`), not from every LED
 
     Returns
     -------
@@ -102,28 +187,43 @@ def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[i
     padding.
     """
     N, L = y.shape
-    rows = np.arange(N)
-    peak = np.argmax(y, axis=1)
-    ymax = y[rows, peak]
     k_core = min(int(k_core), tables.neighbours.shape[1])
-    core = tables.neighbours[peak, :k_core]  # (N, k_core)
-    v = y * (1 / np.maximum(ymax, 1e-30)).astype(y.dtype)[:, None]  # value relative to the peak, in [0, 1]
-    score = np.sqrt(v)
-    score -= v  # sqrt(v) - v: the normal's Fisher information per LED of a GGX lobe (see module docstring)
-    score[v <= tau] = 0
-    score[rows[:, None], core] = 0
-    total = np.maximum(score.sum(axis=1, dtype=np.float64), 1e-30)
     prio = tables.priority.astype(np.float32)
-    p = [(int(k) / total).astype(np.float32) for k in k_spread]
-    # the largest subset in one pass over (N, L); the smaller ones are its kept picks with lower priority
-    pick = np.less(prio[None, :], score * p[-1][:, None])
-    r, c = np.divmod(np.flatnonzero(pick), L)  # row-major, as np.nonzero but much faster
+    peak = np.empty(N, np.int64)
+    p = [np.empty(N, np.float32) for _ in k_spread]
+    picks_r, picks_c, picks_s = [], [], []
+    # rows in blocks whose (rows, L) temporaries stay in the CPU cache (measured 2-3x faster than whole chunks)
+    step = max(1, SELECT_BLOCK_VALUES // max(L, 1))
+    for s0 in range(0, N, step):
+        yb = y[s0:s0 + step]
+        n = yb.shape[0]
+        rows = np.arange(n)
+        pk = np.argmax(yb, axis=1)
+        peak[s0:s0 + n] = pk
+        v = yb * (1 / np.maximum(yb[rows, pk], 1e-30)).astype(y.dtype)[:, None]  # relative to the peak, in [0, 1]
+        score = np.sqrt(v)
+        score -= v  # sqrt(v) - v: the normal's Fisher information per LED of a GGX lobe (see module docstring)
+        score[v <= tau] = 0
+        if restrict:
+            score[~tables.candidates(pk)] = 0
+        score[rows[:, None], tables.neighbours[pk, :k_core]] = 0
+        total = np.maximum(score.sum(axis=1, dtype=np.float64), 1e-30)
+        for pi, k in zip(p, k_spread):
+            pi[s0:s0 + n] = (int(k) / total).astype(np.float32)
+        # the largest subset in one pass; the smaller ones are its kept picks with lower priority
+        pick = np.less(prio[None, :], score * p[-1][s0:s0 + n, None])
+        r, c = np.divmod(np.flatnonzero(pick), L)  # row-major, as np.nonzero but much faster
+        picks_r.append(r + s0)
+        picks_c.append(c)
+        picks_s.append(score[r, c])
+    core = tables.neighbours[peak, :k_core]  # (N, k_core)
+    r, c, sc = np.concatenate(picks_r), np.concatenate(picks_c), np.concatenate(picks_s)
     out = [None] * len(k_spread)
     for i in range(len(k_spread) - 1, -1, -1):  # largest first: each smaller subset is taken from the kept picks
-        keep = prio[c] < score[r, c] * p[i][r]
-        r, c = r[keep], c[keep]
+        keep = prio[c] < sc * p[i][r]
+        r, c, sc = r[keep], c[keep], sc[keep]
         spread, sval, kept = _slots(N, r, c, int(k_spread[i]), peak)
-        r, c = r[kept], c[kept]
+        r, c, sc = r[kept], c[kept], sc[kept]
         out[i] = Selection(
             index=np.concatenate([core, spread], axis=1),
             valid=np.concatenate([np.ones((N, k_core), bool), sval], axis=1),

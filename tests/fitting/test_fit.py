@@ -74,6 +74,17 @@ def test_accuracy_with_2_percent_noise(noisy_fit, truth, record_property):
     assert np.percentile(e["normal"], 90) <= 1.0
 
 
+def test_accuracy_with_restricted_spread_candidates(rig32, rig64, truth):
+    """``candidates="coarse-window"`` (what --sparse-leds decodes) meets the same targets on synthetic lumitexels."""
+    dg, sp = render(rig64, truth, noise=NOISE, seed=52)
+    e = errors(fit_lumitexels(rig32, truth["pos"], dg, sp, config=FitConfig(candidates="coarse-window")), truth)
+    med = {k: float(np.median(v)) for k, v in e.items()}
+    print("medians:", med)
+    assert med["normal"] <= TARGET_NORMAL_MEDIAN_DEG
+    assert med["alpha"] <= TARGET_ALPHA_MEDIAN
+    assert med["tangent"] <= TARGET_TANGENT_MEDIAN_DEG
+
+
 def test_output_is_canonical(noisy_fit):
     r = noisy_fit
     assert r.normal.dtype == np.float32 and r.normal.shape == (N, 3)

@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from svbrdf_tool.fitting.leds import LedTables, lit_leds, select_leds
 from svbrdf_tool.fitting.synthetic import random_texels, render
 
 
-def test_subsets_are_nested_cover_the_lobe_and_are_deterministic(rig32, rig64):
+@pytest.mark.parametrize("restrict", [False, True], ids=["all-leds", "coarse-window"])
+def test_subsets_are_nested_cover_the_lobe_and_are_deterministic(rig32, rig64, restrict):
     p = random_texels(40, seed=21)
     _, spec = render(rig64, p)
     tables = LedTables.build(rig32, 48)
     tau = 1e-3
-    coarse, fine = select_leds(spec, tables, 48, (64, 256), tau)
-    again = select_leds(spec, tables, 48, (64, 256), tau)
+    coarse, fine = select_leds(spec, tables, 48, (64, 256), tau, restrict=restrict)
+    again = select_leds(spec, tables, 48, (64, 256), tau, restrict=restrict)
     np.testing.assert_array_equal(fine.index, again[1].index)
     rows = np.arange(40)
     peak = np.argmax(spec, axis=1)
@@ -27,13 +29,14 @@ def test_subsets_are_nested_cover_the_lobe_and_are_deterministic(rig32, rig64):
         f = set(fine.index[i, 48:][fine.valid[i, 48:]])
         assert c <= f  # nested
         assert not (f & set(coarse.index[i, :48]))  # the spread excludes the core
-        cand = np.flatnonzero(spec[i] > tau * spec[i].max())
-        assert f <= set(cand)  # spread LEDs carry the lobe
+        allowed = tables.candidates(peak[i:i + 1])[0] if restrict else True
+        cand = np.flatnonzero((spec[i] > tau * spec[i].max()) & allowed)
+        assert f <= set(cand)  # spread LEDs carry the lobe, among the candidates
         n_cand = len(set(cand) - set(coarse.index[i, :48]))
-        if n_cand <= 256:
+        if n_cand <= 64:
             assert len(f) == n_cand  # a small lobe is taken whole
-        else:
-            assert 150 <= len(f) <= 256  # a large one is subsampled to about k_spread
+        else:  # a larger one is subsampled (LED l kept with probability min(1, k score_l / sum score))
+            assert 0.5 * min(n_cand, 256) <= len(f) <= 256
 
 
 def test_neighbour_table_is_sorted_by_distance(rig32):
@@ -62,3 +65,19 @@ def test_lit_leds_takes_every_led_above_the_threshold(rig32, rig64):
                 assert got == lit
             else:  # capped: a subsample of about the cap
                 assert got <= lit and 1500 < len(got) <= 2000
+
+
+def test_candidates_are_the_coarse_subset_and_a_window_around_the_peak(rig32):
+    tables = LedTables.build(rig32, 48)
+    pos = np.asarray(rig32.led_positions_mm, float)
+    assert tables.coarse.size == 12288 // 16
+    assert 30 < tables.coarse_spacing_mm < 45  # the 10 mm grid thinned 16x: ~4 pitches apart
+    peak = np.array([660, 4096, 12287])
+    cand = tables.candidates(peak)
+    for row, led in enumerate(peak):
+        d = np.linalg.norm(pos - pos[led], axis=1)
+        near = d <= tables.window.radius_mm
+        expect = near.copy()
+        expect[tables.coarse] = True
+        np.testing.assert_array_equal(cand[row], expect)
+        assert np.isin(tables.neighbours[led], np.flatnonzero(near)).all()  # the core lies inside the window
