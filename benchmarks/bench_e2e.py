@@ -33,21 +33,21 @@ def main(argv=None):
     ap.add_argument("--resolution", type=int, default=1024)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--chunk", type=int, default=8192)
-    ap.add_argument("--sparse-leds", action="store_true", help="pass --sparse-leds to reconstruct")
+    ap.add_argument("--all-leds", action="store_true", help="pass --all-leds to reconstruct")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "recon"
         cmd = [sys.executable, "-m", "svbrdf_tool.cli", "reconstruct", args.scan, "-o", str(out), "--model", args.model,
                "--resolution", str(args.resolution), "--workers", str(args.workers), "--chunk", str(args.chunk), "-q"]
-        if args.sparse_leds:
-            cmd.append("--sparse-leds")
+        if args.all_leds:
+            cmd.append("--all-leds")
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True)
         wall = time.perf_counter() - t0
         peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         report = json.loads((out / "report.json").read_text())
     print(f"resolution {args.resolution}^2 ({report['statistics']['valid_texels']} texels), workers {args.workers}, "
-          f"chunk {args.chunk}, {'sparse LEDs ' + str(report['statistics']['sparse_inference']) if args.sparse_leds else 'all LEDs'}")
+          f"chunk {args.chunk}, {'all LEDs' if args.all_leds else 'sparse LEDs ' + str(report['statistics']['sparse_inference'])}")
     for k, v in report["timings_s"].items():
         print(f"  {k:<16} {v:9.1f} s")
     n = report["statistics"]["valid_texels"]

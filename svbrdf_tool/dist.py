@@ -69,7 +69,7 @@ def init_ray(address: str | None = None):
 def _actor_class(ray):
     @ray.remote
     class ChunkActor:
-        def __init__(self, model_dir, device, patterns, n_experts, threads, sparse=False):
+        def __init__(self, model_dir, device, patterns, n_experts, threads, sparse=True):
             from .inference import load_model
             from .physics import Rig
             from .reconstruct import ChunkProcessor
@@ -89,7 +89,7 @@ def _one_line(e: BaseException) -> str:
     return text[-1].strip() if text else type(e).__name__
 
 
-def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, actors=None, threads=1, sparse=False):
+def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, actors=None, threads=1, sparse=True):
     """Process ``chunks`` (an iterable of ``(gray, positions_mm, rgb)``) on Ray actors; yields results in order.
 
     ``model_dir`` is sent as an absolute path: on a cluster it must name the same

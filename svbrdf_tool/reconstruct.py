@@ -50,7 +50,7 @@ class ReconstructConfig:
     """Fitting processes (one thread each)."""
     threads: int = 2
     """ONNX Runtime intra-op threads."""
-    sparse: bool = False
+    sparse: bool = True
     """Decode the specular lumitexel only on the LEDs a restricted fit reads (:mod:`.inference.sparse`)."""
 
 
@@ -141,7 +141,7 @@ class ChunkProcessor:
     """
 
     def __init__(self, net, rig, patterns, n_experts: int, workers: int = 1, led_intensity_rgb=None,
-                 sparse: bool = False):
+                 sparse: bool = True):
         from .inference.sparse import plan_for, sparse_supported
 
         self.net, self.rig, self.patterns = net, rig, np.asarray(patterns, np.float32)
@@ -268,7 +268,7 @@ def reconstruct(
     chunk: int = 8192,
     workers: int = 2,
     threads: int = 2,
-    sparse: bool = False,
+    sparse: bool = True,
     progress: bool = True,
     executor: str = "local",
     address: str | None = None,
@@ -296,8 +296,9 @@ def reconstruct(
         Decode the network's specular lumitexel only on the LEDs that a fit with
         restricted spread candidates reads (``FitConfig(candidates="coarse-window")``),
         per block of 256 texels (:mod:`svbrdf_tool.inference.sparse`): 1.9-2.8x
-        faster inference at 1024² on lightstage-12288, somewhat less accurate
-        normals with the shipped model (docs/performance.md).  Default: every LED.
+        faster inference at 1024² on lightstage-12288, the same accuracy within
+        the run-to-run spread (docs/performance.md).  False decodes every LED and
+        draws the fit's spread from all of them.
     executor : "local" or "ray"
         ``ray`` processes the chunks on Ray actors (:mod:`svbrdf_tool.dist`),
         connecting to ``address`` or starting a local instance.

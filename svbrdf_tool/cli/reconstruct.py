@@ -18,13 +18,13 @@ import click
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="ray: chunks of texels on Ray actors (the dist extra).")
 @click.option("--address", default=None, help="Ray cluster address (HOST:PORT); default: a local Ray instance.")
-@click.option("--sparse-leds", is_flag=True,
-              help="Decode the specular lumitexel only on the LEDs a restricted fit reads: ~2x faster inference, "
-                   "somewhat less accurate (docs/performance.md).")
+@click.option("--all-leds", is_flag=True,
+              help="Decode the specular lumitexel on every LED and fit from all of them (~2x slower inference; "
+                   "default: only the LEDs the fit reads, docs/performance.md).")
 @click.option("--no-materials", is_flag=True, help="Skip the glTF/USD materials.")
 @click.option("--overwrite", is_flag=True, help="Replace OUT even if it is not an earlier svbrdf-tool output.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
-def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, threads, executor, address, sparse_leds,
+def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, threads, executor, address, all_leds,
             no_materials, overwrite, quiet):
     """Reconstruct the anisotropic GGX SVBRDF of SCAN_DIR into OUT.
 
@@ -37,7 +37,7 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
     out = reconstruct_to_folder(
         scan_dir, out_dir, model=model, materials=not no_materials, overwrite=overwrite,
         resolution=resolution, patterns=patterns, chunk=chunk, workers=workers, threads=threads, progress=not quiet,
-        executor=executor, address=address, sparse=sparse_leds,
+        executor=executor, address=address, sparse=not all_leds,
     )
     import json
 

@@ -16,22 +16,18 @@ Per texel, from the specular lumitexel ``y`` (N, L) and ``v = y / max(y)``:
 - :func:`lit_leds`: all LEDs with ``v > tau`` (up to a cap), for the optional
   polishing stage.
 
-With ``restrict`` (``FitConfig(candidates="coarse-window")``) the spread is drawn
-only from a fixed *coarse* subset of the device (``L / 16`` LEDs, a farthest-point
-sample: one every ~37 mm on lightstage-12288) and every LED within
-:data:`WINDOW_SPACINGS` coarse spacings of the peak (74 mm there): dense where the
-lobe is, sparse in its tails.  The LEDs one texel's fit reads are then known from
-its peak alone, so a pipeline need not decode the others
-(:mod:`svbrdf_tool.inference.sparse`).  On synthetic lumitexels the accuracy tests
-pass either way; on the shipped network's decoded lumitexels the far tails help
-(brushed example at 256²: normal median 16.1 instead of 14.9 degrees), which is
-why it is not the default.
-
-Each LED has a fixed pseudo-random priority ``u_l`` in [0, 1); LED ``l`` is
-picked when ``u_l < score_l * k / sum(score)``, so subsets of different sizes
-are nested (coarse within fine) and the choice is deterministic.  Everything is
-vectorised over texels (a few passes over the L values and one ``flatnonzero``);
-no per-texel sort.
+With ``restrict`` (``FitConfig(candidates="coarse-window")``, what the pipeline
+uses with its sparse inference) the spread is drawn only from a fixed *coarse*
+subset of the device (``L / 16`` LEDs, a farthest-point sample: one every ~37 mm
+on lightstage-12288) and every LED within :data:`WINDOW_SPACINGS` coarse spacings
+of the peak (74 mm there): dense where the lobe is, sparse in its tails.  A coarse
+LED outside the window stands for the ``L / C`` LEDs around it, so its score is
+multiplied by ``L / C``: the picks then spread over the lobe as they would over
+all LEDs (without that factor the fit leaned on the window and the normals of
+the shipped network's lumitexels were 1.2 degrees worse; with it, within the
+run-to-run spread, docs/performance.md).  The LEDs one texel's fit reads are then
+known from its peak alone, so a pipeline need not decode the others
+(:mod:`svbrdf_tool.inference.sparse`).
 """
 
 from __future__ import annotations
@@ -132,12 +128,17 @@ class LedTables:
         window = Windows.build(tree, pos, WINDOW_SPACINGS * spacing)
         return cls(neighbours=nb, priority=priority, coarse=coarse, coarse_spacing_mm=spacing, window=window)
 
+    def window_mask(self, peak: np.ndarray) -> np.ndarray:
+        """(N, L) bool: the LEDs within the window of each texel's brightest LED ``peak`` (N,)."""
+        mask = np.zeros((peak.size, self.n_leds), bool)
+        row, led = self.window.gather(peak)
+        mask[row, led] = True
+        return mask
+
     def candidates(self, peak: np.ndarray) -> np.ndarray:
         """(N, L) bool: the spread's candidate LEDs of texels whose brightest LED is ``peak`` (N,)."""
-        cand = np.zeros((peak.size, self.n_leds), bool)
+        cand = self.window_mask(peak)
         cand[:, self.coarse] = True
-        row, led = self.window.gather(peak)
-        cand[row, led] = True
         return cand
 
 
@@ -205,7 +206,12 @@ def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[i
         score -= v  # sqrt(v) - v: the normal's Fisher information per LED of a GGX lobe (see module docstring)
         score[v <= tau] = 0
         if restrict:
-            score[~tables.candidates(pk)] = 0
+            window = tables.window_mask(pk)
+            outside = ~window
+            outside[:, tables.coarse] = False
+            score[outside] = 0
+            tail = ~window[:, tables.coarse]  # coarse LEDs outside the window stand for the LEDs around them
+            score[:, tables.coarse] *= np.where(tail, np.float32(tables.n_leds / tables.coarse.size), np.float32(1))
         score[rows[:, None], tables.neighbours[pk, :k_core]] = 0
         total = np.maximum(score.sum(axis=1, dtype=np.float64), 1e-30)
         for pi, k in zip(p, k_spread):
