@@ -51,3 +51,66 @@ def sigint_blocked():
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+_BLAS_LOCK = threading.Lock()
+_BLAS_STATE = {"users": 0, "saved": [], "controls": None}
+_OPENBLAS_SYMBOLS = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+                     ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+                     ("openblas_set_num_threads64_", "openblas_get_num_threads64_"),
+                     ("openblas_set_num_threads", "openblas_get_num_threads"))
+
+
+def _openblas_controls() -> list:
+    """``(set, get)`` ctypes functions of each OpenBLAS library loaded in this process (Linux; else [])."""
+    import ctypes
+
+    found = []
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({line.split()[-1] for line in f if "openblas" in line.lower() and "/" in line})
+    except OSError:
+        return found
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for set_name, get_name in _OPENBLAS_SYMBOLS:
+            if hasattr(lib, set_name) and hasattr(lib, get_name):
+                setter, getter = getattr(lib, set_name), getattr(lib, get_name)
+                setter.argtypes, setter.restype, getter.restype = [ctypes.c_int], None, ctypes.c_int
+                found.append((setter, getter))
+                break
+    return found
+
+
+@contextlib.contextmanager
+def blas_single_threaded():
+    """OpenBLAS runs one thread inside the block (each OpenBLAS loaded in this process; elsewhere a no-op).
+
+    Multi-threaded OpenBLAS splits a matrix product differently from one thread, which
+    changes the last bit of some sums.  The pool workers run one thread each
+    (:func:`single_threaded_children`); the in-process paths of the fit and the
+    renderer use this, so that every path gives the same values.  The setting is
+    process-wide: nested and concurrent users share it, and the last to leave
+    restores the previous thread counts.
+    """
+    with _BLAS_LOCK:
+        if _BLAS_STATE["users"] == 0:
+            import numpy  # noqa: F401  (loads numpy's OpenBLAS before the libraries are looked up)
+
+            if _BLAS_STATE["controls"] is None:
+                _BLAS_STATE["controls"] = _openblas_controls()
+            _BLAS_STATE["saved"] = [(s, g()) for s, g in _BLAS_STATE["controls"]]
+            for s, _ in _BLAS_STATE["saved"]:
+                s(1)
+        _BLAS_STATE["users"] += 1
+    try:
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _BLAS_STATE["users"] -= 1
+            if _BLAS_STATE["users"] == 0:
+                for s, n in _BLAS_STATE["saved"]:
+                    s(n)

@@ -44,7 +44,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .._pools import sigint_blocked, single_threaded_children
+from .._pools import blas_single_threaded, sigint_blocked, single_threaded_children
 from ..errors import InputError
 from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
 from ..physics.lumitexel import Rig
@@ -659,9 +659,10 @@ def fit_lumitexels(
             progress.update(n)
 
     if workers <= 1 or len(chunks) <= 1:
-        for s, e in chunks:
-            meas = None if measurements_rgb is None else measurements_rgb[s:e]
-            store(s, fit_chunk(ctx, positions_mm[s:e], diffuse[s:e], specular[s:e], meas))
+        with blas_single_threaded():  # as the pool's workers: the same last bits (svbrdf_tool._pools)
+            for s, e in chunks:
+                meas = None if measurements_rgb is None else measurements_rgb[s:e]
+                store(s, fit_chunk(ctx, positions_mm[s:e], diffuse[s:e], specular[s:e], meas))
     else:
         from multiprocessing import shared_memory
 

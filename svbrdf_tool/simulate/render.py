@@ -37,7 +37,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .._pools import single_threaded_children
+from .._pools import blas_single_threaded, single_threaded_children
 from ..device import Device
 from ..errors import MismatchError
 from ..fitting.patterned import pattern_basis
@@ -301,9 +301,10 @@ def shade_points(
     starts = list(range(0, n, chunk))
     with Progress(n, desc, unit=unit, enabled=progress) as bar:
         if workers <= 1 or len(starts) <= 1:
-            for s in starts:
-                out[s : s + chunk] = shade(rig, weights, pts.take(slice(s, s + chunk)))
-                bar.update(min(chunk, n - s))
+            with blas_single_threaded():  # as the pool's workers: the same values whatever ``workers``
+                for s in starts:
+                    out[s : s + chunk] = shade(rig, weights, pts.take(slice(s, s + chunk)))
+                    bar.update(min(chunk, n - s))
             return out
         import multiprocessing as mp
 
