@@ -22,7 +22,7 @@ import click
 @click.option("--holdout-kind", default="uniform", show_default=True, type=click.Choice(["uniform", "sparse"]), help="Random patterns of the held-out captures: every LED at a random level, or ~2 % of the LEDs on (sharp highlights).")
 @click.option("--dark", is_flag=True, help="Add a fixed-pattern dark current and write a dark frame.")
 @click.option("--workers", type=click.IntRange(1, 256), help="Rendering processes (default: the CPUs available).")
-@click.option("--chunk", default=256, show_default=True, type=click.IntRange(1, 1 << 16), help="Pixels per rendering chunk (bounds memory: ~chunk x LEDs x 150 bytes).")
+@click.option("--chunk", default=256, show_default=True, type=click.IntRange(1, 1 << 16), help="Pixels per rendering chunk (a unit of work of the process pool; the kernel's own work arrays are ~3.5 MB whatever the chunk).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT even if it is not an earlier scan.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def command(material, maps_dir, device, patterns, n_patterns, out_dir, resolution, exposures, noise, fmt, seed,
