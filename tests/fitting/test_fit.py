@@ -292,3 +292,46 @@ def test_small_device_and_empty_input():
     r = fit_lumitexels(rig, p["pos"], dg, sp)
     e = errors(r, p)
     assert np.median(e["normal"]) < 0.1 and np.median(e["alpha"]) < 0.02
+
+
+def test_a_dead_worker_is_an_error_not_a_hang():
+    """A pool worker killed from outside (as by the OOM killer) ends the call with one SvbrdfError."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from svbrdf_tool.device import load_device
+    from svbrdf_tool.errors import SvbrdfError
+    from svbrdf_tool.fitting import fit as fit_mod
+    from svbrdf_tool.fitting import shutdown_pool
+    from svbrdf_tool.physics import Rig
+
+    rig = Rig.from_device(load_device("builtin:lightstage-mini"))
+    p = random_texels(2000, seed=5)
+    dg, sp = render(rig, p)
+    pos, dg, sp = np.tile(p["pos"], (20, 1)), np.tile(dg, (20, 1)), np.tile(sp, (20, 1))  # 40,000 texels of work
+    shutdown_pool()
+    killed = []
+
+    def kill_one():
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:
+            pool = fit_mod._POOL
+            workers = getattr(pool, "_svbrdf_workers", None) if pool is not None else None
+            if workers:
+                time.sleep(1.5)  # the pool has started and is fitting
+                os.kill(workers[0].pid, signal.SIGKILL)
+                killed.append(workers[0].pid)
+                return
+            time.sleep(0.05)
+
+    th = threading.Thread(target=kill_one)
+    th.start()
+    try:
+        with pytest.raises(SvbrdfError, match="worker process died"):
+            fit_lumitexels(rig, pos, dg, sp, workers=2)
+    finally:
+        th.join()
+        shutdown_pool()
+    assert killed
