@@ -18,9 +18,14 @@ import click
 @click.option("--address", default=None, help="Ray cluster address (HOST:PORT); default: a local Ray instance.")
 @click.option("--resolution", default=1024, show_default=True, type=click.IntRange(8, 8192))
 @click.option("--chunk", default=8192, show_default=True, type=click.IntRange(1), help="Texels per chunk (rounded down to a multiple of 256).")
+@click.option("--threads", default=None, type=click.IntRange(1, 256), help="Inference threads per scan (default 2).")
+@click.option("--patterns", type=click.Path(path_type=str), help="Patterns .npy; its hash must match every scan and the model.")
+@click.option("--all-leds", is_flag=True, help="Decode the specular lumitexel on every LED (see reconstruct --help).")
+@click.option("--no-materials", is_flag=True, help="Skip the glTF/USD materials.")
 @click.option("--json", "json_out", is_flag=True, help="Print the summary as JSON instead of a table.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
-def command(scans, out_root, model, jobs, workers, executor, address, resolution, chunk, json_out, quiet):
+def command(scans, out_root, model, jobs, workers, executor, address, resolution, chunk, threads, patterns, all_leds,
+            no_materials, json_out, quiet):
     """Reconstruct every SCAN folder into OUT/<scan name>.
 
     Finished scans (complete report.json) are skipped; a failing scan is reported
@@ -31,9 +36,11 @@ def command(scans, out_root, model, jobs, workers, executor, address, resolution
 
     from ..batch import batch, summary_table
 
-    kwargs = dict(resolution=resolution, chunk=chunk)
+    kwargs = dict(resolution=resolution, chunk=chunk, patterns=patterns, sparse=not all_leds, materials=not no_materials)
     if workers is not None:
         kwargs["workers"] = workers
+    if threads is not None:
+        kwargs["threads"] = threads
     items = batch(
         scans, out_root, model=model, jobs=jobs, executor=executor, address=address, progress=not quiet,
         log=lambda m: click.echo(m, err=True), **kwargs,

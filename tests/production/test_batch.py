@@ -203,3 +203,21 @@ def test_ctrl_c_with_jobs_2_then_resume(capfd, scans, prod_model, tmp_path):
     code, out, _ = _batch(capfd, prod_model, out_root, *good, extra=["--jobs", 2])
     assert code == 0 and out.strip().splitlines()[-1].endswith("0 failed")
     assert all(is_complete(out_root / s.name) for s in good)
+
+
+def test_reconstruct_options_pass_through(capfd, scans, prod_model, tmp_path):
+    """--no-materials, --threads, --patterns and --all-leds reach every scan's reconstruction."""
+    out_root = tmp_path / "out"
+    patterns = Path(prod_model) / "patterns.npy"
+    code, out, err = _batch(capfd, prod_model, out_root, scans[0], extra=("--no-materials", "--threads", 1,
+                                                                          "--patterns", patterns, "--all-leds"))
+    assert code == 0, (out, err)
+    report = json.loads((out_root / "alpha" / "report.json").read_text())
+    assert report["config"]["threads"] == 1 and report["config"]["sparse"] is False
+    assert "materials" not in report and not (out_root / "alpha" / "material.gltf").exists()
+    wrong = tmp_path / "wrong.npy"
+    import numpy as np
+
+    np.save(wrong, np.zeros((2, 3), np.float32))
+    code, out, err = _batch(capfd, prod_model, tmp_path / "out2", scans[0], extra=("--patterns", wrong))
+    assert code == 1 and "wrong.npy" in err and "Traceback" not in err
