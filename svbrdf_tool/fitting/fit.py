@@ -413,6 +413,14 @@ def _fit_specular(ctx: FitContext, positions, wo, y_full, n_trial, diffuse_ok, d
     return state, cost, rms, iters, status.astype(np.uint8)
 
 
+def _all_finite(a) -> bool:
+    """Whether every value of ``a`` is finite; float32 in one pass (their float64 sum cannot overflow)."""
+    a = np.asarray(a)
+    if a.dtype in (np.float32, np.float16):
+        return bool(np.isfinite(np.add.reduce(a.ravel(), dtype=np.float64)))
+    return bool(np.all(np.isfinite(a)))
+
+
 def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb=None) -> dict:
     """Fit one chunk of texels; returns the :class:`FitResult` fields as a dict of arrays."""
     cfg = ctx.config
@@ -423,7 +431,7 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
     if N == 0:
         return out
     for name, a in (("diffuse", diffuse), ("specular", specular), ("measurements_rgb", measurements_rgb)):
-        if a is not None and not np.all(np.isfinite(a)):
+        if a is not None and not _all_finite(a):
             raise InputError(f"{name} holds NaN or infinite values")
     diffuse = np.maximum(diffuse, 0)
     specular = np.maximum(specular, 0)
@@ -446,7 +454,8 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
     idx = np.nonzero(has_spec)[0]
     if idx.size:
         state, cost, rms, iters, st = _fit_specular(
-            ctx, pos[idx], wo[idx], y_full[idx], dfit.normal[idx], dfit.ok[idx], dfit.normal_cov[idx]
+            ctx, pos[idx], wo[idx], y_full if idx.size == N else y_full[idx], dfit.normal[idx], dfit.ok[idx],
+            dfit.normal_cov[idx]
         )
         frame[idx] = state.frame
         ax[idx], ay[idx], rho_s[idx] = np.exp(state.la), np.exp(state.lb), np.exp(state.ls)
