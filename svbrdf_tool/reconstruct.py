@@ -203,7 +203,10 @@ class ChunkProcessor:
         for b0 in range(0, N, BLOCK):
             rows = np.arange(b0, min(b0 + BLOCK, N))
             leds = plan.block_leds(coarse_peak[(probes >= b0) & (probes < rows[-1] + 1)])
-            res = self.infer(gray[rows], take(rows), leds)
+            # straight to the network: a block's rows are the same whatever the chunking, so a row alone in its
+            # expert's batch is alone in every run (the pair trick of infer() is needed only for chunk-wide calls)
+            res = self.net.run(gray[rows], positions_mm=take(rows), chunk=max(rows.size, 1), progress=False,
+                               specular_leds=leds)
             for k in ("diffuse", "expert", "gate"):
                 out[k][rows] = res[k]
             out["specular"][b0:rows[-1] + 1, leds] = res["specular"]

@@ -1,8 +1,9 @@
 """Sparse specular inference (svbrdf_tool.inference.sparse, ChunkProcessor.infer_sparse, --sparse-leds).
 
 Tolerances: values on the evaluated LEDs are the same network outputs, but the graph
-gathers the last layer's columns, which rounds differently in the last float32 bit:
-1e-5 relative to the row's peak (measured 4.8e-6 absolute at peaks ~1 on lightstage-12288).
+gathers the last layer's columns, and a row alone in its expert's batch within a block
+runs a one-row product: both round differently in the last float32 bits, 1e-5 relative
+to the row's peak (measured 4.8e-6 absolute at peaks ~1 on lightstage-12288).
 """
 
 from __future__ import annotations
@@ -99,8 +100,11 @@ def test_infer_sparse_matches_the_full_network(mini_inputs):
     assert proc.plan is not None
     full = proc.infer(gray, pos)
     out, sample, stats = proc.infer_sparse(gray, pos)
-    for k in ("diffuse", "expert", "gate"):
+    for k in ("expert", "gate"):  # the gating runs on every row of each call: the same values
         assert np.array_equal(out[k], full[k]), k
+    # a row alone in its expert's batch within a block runs the decoder as a one-row product (another kernel)
+    d_scale = full["diffuse"].max(axis=1, keepdims=True)
+    assert np.all(np.abs(out["diffuse"] - full["diffuse"]) <= VALUE_RTOL * d_scale)
     y, ref = out["specular"], full["specular"]
     peak = ref.max(axis=1, keepdims=True)
     on = y != 0
