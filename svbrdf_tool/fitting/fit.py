@@ -45,7 +45,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .._pools import blas_single_threaded, sigint_blocked, single_threaded_children
-from ..errors import InputError, SvbrdfError
+from ..errors import InputError
 from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
 from ..physics.lumitexel import Rig
 from .albedo import rgb_albedo
@@ -532,31 +532,7 @@ def _spawn_pool(workers: int, static: FitContext):
     import multiprocessing as mp
 
     with single_threaded_children(), sigint_blocked():  # see svbrdf_tool._pools
-        pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(static,))
-    pool._svbrdf_workers = list(pool._pool)  # the worker processes: a pool worker only ends when it dies
-    return pool
-
-
-def _results(pool, iterator, poll_s: float = 1.0):
-    """The pool's results; an :class:`SvbrdfError` when a worker process died.
-
-    ``multiprocessing.Pool`` replaces a dead worker but waits forever for the task it
-    held (a worker killed by the system's out-of-memory killer, say); this waits in
-    steps of ``poll_s`` and looks at the workers in between.
-    """
-    import multiprocessing as mp
-
-    while True:
-        try:
-            yield iterator.next(timeout=poll_s)
-        except StopIteration:
-            return
-        except mp.TimeoutError:
-            dead = [w for w in getattr(pool, "_svbrdf_workers", []) if w.exitcode is not None]
-            if dead:
-                raise SvbrdfError(
-                    f"a fitting worker process died (exit code {dead[0].exitcode}; killed by the system, e.g. for "
-                    f"memory?); try fewer --workers or a smaller --chunk") from None
+        return mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(static,))
 
 def _pool_for(workers: int, ctx: FitContext):
     """``(pool, shared)``: a process pool for ``ctx`` (its interpolation table travels with each task).
@@ -711,7 +687,7 @@ def fit_lumitexels(
                 (s, e, ctx.table, positions_mm[s:e], diffuse[s:e], ref, None if measurements_rgb is None else measurements_rgb[s:e])
                 for s, e in chunks
             )
-            for start, part in _results(pool, pool.imap_unordered(_worker_run, tasks)):
+            for start, part in pool.imap_unordered(_worker_run, tasks):
                 store(start, part)
             failed = False
         finally:
