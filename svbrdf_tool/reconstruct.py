@@ -397,7 +397,7 @@ def reconstruct(
             cost[idx] = res["cost"]
             counts += res["counts"]
             lum_sum += res["lum_sum"]
-            lum_counts += res.get("lum_counts", res["counts"])
+            lum_counts += res["lum_counts"]
             for k, v in (res.get("sparse") or {}).items():
                 sparse_stats[k] += v
             status_counts += res["status_counts"]

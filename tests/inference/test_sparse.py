@@ -1,4 +1,4 @@
-"""Sparse specular inference (svbrdf_tool.inference.sparse, ChunkProcessor.infer_sparse, --sparse-leds).
+"""Sparse specular inference (svbrdf_tool.inference.sparse, ChunkProcessor.infer_sparse; reconstruct decodes sparsely unless --all-leds).
 
 Tolerances: values on the evaluated LEDs are the same network outputs, but the graph
 gathers the last layer's columns, and a row alone in its expert's batch within a block
