@@ -15,6 +15,7 @@ session and process pool.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import time
@@ -52,6 +53,10 @@ class ReconstructConfig:
     """ONNX Runtime intra-op threads."""
     sparse: bool = True
     """Decode the specular lumitexel only on the LEDs a restricted fit reads (:mod:`.inference.sparse`)."""
+    pipelined: bool = True
+    """One chunk's fit overlaps the next chunk's inference (local executor, ``workers > 1``;
+    :meth:`ChunkProcessor.pipelined`).  The report's ``inference`` and ``fitting`` timings are
+    then sums of overlapping stage times and may add up to more than ``total``."""
 
 
 @dataclass
@@ -133,6 +138,17 @@ def limit_normals(normal, tangent, max_angle_deg: float = MAX_NORMAL_ANGLE_DEG):
     return n, t, int(bad.sum())
 
 
+def _zeroed(buffer, shape) -> np.ndarray:
+    """``buffer[:shape[0]]`` zero-filled (a float32 array of at least ``shape``), or a new zeroed array."""
+    if buffer is None:
+        return np.zeros(shape, np.float32)
+    if buffer.dtype != np.float32 or buffer.ndim != 2 or buffer.shape[0] < shape[0] or buffer.shape[1] != shape[1]:
+        raise ValueError(f"specular_out must be float32 of at least {shape}, got {buffer.dtype} {buffer.shape}")
+    view = buffer[: shape[0]]
+    view.fill(0)
+    return view
+
+
 class ChunkProcessor:
     """Inference + GGX fit of one chunk of texels; the unit of work of every executor.
 
@@ -177,14 +193,16 @@ class ChunkProcessor:
                     v[lone] = again[k][::2]
         return out
 
-    def infer_sparse(self, gray, positions_mm) -> tuple[dict, np.ndarray, dict]:
+    def infer_sparse(self, gray, positions_mm, specular_out=None) -> tuple[dict, np.ndarray, dict]:
         """The network's outputs with the specular lumitexel on the LEDs the fit reads (:mod:`.inference.sparse`).
 
         Returns ``(outputs, sample, stats)``: ``outputs`` as :meth:`infer` (specular
         0 outside each block's LED set), ``sample`` the rows evaluated on all LEDs
         for the gating picture (the first texel of each expert in each block), and
         ``stats`` (``leds``: summed LED-set sizes over blocks, ``blocks``,
-        ``full_rows``: texels recomputed on all LEDs).
+        ``full_rows``: texels recomputed on all LEDs).  ``specular_out``, a float32
+        array of at least (N, L), receives the specular lumitexels (its first N rows;
+        reusing one saves the page faults of a fresh 400 MB array per chunk).
         """
         from .inference.sparse import BLOCK, PROBE_STRIDE
 
@@ -196,7 +214,7 @@ class ChunkProcessor:
         probes = np.arange(0, N, PROBE_STRIDE)
         coarse_peak = plan.coarse[np.argmax(self.infer(gray[probes], take(probes), plan.coarse)["specular"], axis=1)]
         out = {"diffuse": np.empty((N, self.net.n_groups), np.float32),
-               "specular": np.zeros((N, plan.n_leds), np.float32),
+               "specular": _zeroed(specular_out, (N, plan.n_leds)),
                "expert": np.empty(N, np.int64), "gate": np.empty(N, np.float32)}
         redo, sample = [], []
         stats = {"leds": 0, "blocks": 0, "full_rows": 0}
@@ -223,13 +241,60 @@ class ChunkProcessor:
         return out, np.concatenate(sample), stats
 
     def __call__(self, gray, positions_mm, rgb) -> dict:
-        from .fitting import FitConfig, fit_lumitexels
+        """Inference and fit of one chunk: the result dict that :func:`reconstruct` assembles."""
+        return self.fit_stage(self.infer_stage(gray, positions_mm), positions_mm, rgb)
 
+    def pipelined(self, chunks):
+        """``self(*chunk)`` for each ``(gray, positions_mm, rgb)`` of ``chunks``, in order, overlapping the stages.
+
+        With ``workers > 1`` the fit of one chunk runs (its pool does the work; a
+        thread here waits on it) while this thread decodes the next chunk, so the
+        cores do not idle through the stages' serial parts: ~10 % less wall time at
+        1024² on the 2-core machine (docs/performance.md).  The results are those of
+        ``self(*chunk)`` exactly.  Two specular buffers alternate (one being fitted,
+        one being decoded).  With ``workers == 1`` the chunks run one after the other.
+        """
+        if self.workers <= 1:
+            yield from (self(*c) for c in chunks)
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        buffers = [None, None]
+        pending = None
+        ex = ThreadPoolExecutor(1, thread_name_prefix="svbrdf-fit")
+        try:
+            for i, (gray, positions_mm, rgb) in enumerate(chunks):
+                slot = i % 2
+                if self.plan is not None:
+                    n = np.asarray(gray).shape[0]
+                    if buffers[slot] is None or buffers[slot].shape[0] < n:
+                        buffers[slot] = np.empty((n, self.plan.n_leds), np.float32)
+                inferred = self.infer_stage(gray, positions_mm, specular_out=buffers[slot])
+                if pending is not None:
+                    yield pending.result()
+                pending = ex.submit(self.fit_stage, inferred, positions_mm, rgb)
+            if pending is not None:
+                done, pending = pending, None
+                yield done.result()
+        finally:
+            if pending is not None:  # stopped early (an error, Ctrl-C): let the running fit end before the pool is touched
+                pending.cancel() or pending.exception()
+            ex.shutdown(wait=True)
+
+    def infer_stage(self, gray, positions_mm, specular_out=None) -> dict:
+        """The network's outputs for one chunk (sparse when the device allows it), for :meth:`fit_stage`."""
         t0 = time.perf_counter()
         if self.plan is not None:
-            out, sample, sparse_stats = self.infer_sparse(gray, positions_mm)
+            out, sample, sparse_stats = self.infer_sparse(gray, positions_mm, specular_out)
         else:
             out, sample, sparse_stats = self.infer(gray, positions_mm), None, None
+        return {"out": out, "sample": sample, "sparse": sparse_stats, "seconds": time.perf_counter() - t0}
+
+    def fit_stage(self, inferred: dict, positions_mm, rgb) -> dict:
+        """GGX fit of one chunk decoded by :meth:`infer_stage`: the result dict of :meth:`__call__`."""
+        from .fitting import FitConfig, fit_lumitexels
+
+        out, sample, sparse_stats = inferred["out"], inferred["sample"], inferred["sparse"]
         t1 = time.perf_counter()
         e = out["expert"].astype(np.int64)
         counts = np.bincount(e, minlength=self.n_experts)
@@ -259,7 +324,7 @@ class ChunkProcessor:
             "cost": np.zeros(len(gray), np.float32) if cost is None else cost,
             "counts": counts, "lum_sum": lum_sum, "lum_counts": lum_counts,
             "sparse": sparse_stats,
-            "timings": {"inference": t1 - t0, "fitting": t2 - t1},
+            "timings": {"inference": inferred["seconds"], "fitting": t2 - t1},
         }
 
 
@@ -320,13 +385,14 @@ def reconstruct(
     if chunk < 1 or workers < 1 or threads < 1:
         raise InputError("chunk, workers and threads must be >= 1")
     cfg = ReconstructConfig(resolution=int(resolution), chunk=aligned_chunk(chunk), workers=int(workers),
-                            threads=int(threads), sparse=bool(sparse))
+                            threads=int(threads), sparse=bool(sparse), pipelined=executor == "local" and workers > 1)
     timer = Timer()
     t_all = time.perf_counter()
 
     model_dir = Path(model) if model is not None else default_model_dir()
     t0 = time.perf_counter()
-    net = load_model(model_dir, threads=cfg.threads)
+    # the local executor overlaps inference with a fit pool when workers > 1: ONNX Runtime's idle threads must not spin
+    net = load_model(model_dir, threads=cfg.threads, spinning=not cfg.pipelined)
     timer.add("load_model", time.perf_counter() - t0)
 
     t0 = time.perf_counter()
@@ -373,7 +439,7 @@ def reconstruct(
     if executor == "local":
         processor = ChunkProcessor(net, rig, patterns_arr, n_experts, workers=cfg.workers,
                                    led_intensity_rgb=device.led_intensity, sparse=cfg.sparse)
-        results = (processor(gray[sl], positions[sl], rgb[sl]) for sl in slices)
+        results = processor.pipelined((gray[sl], positions[sl], rgb[sl]) for sl in slices)
     elif executor == "ray":
         from .dist import run_chunks
 
@@ -382,7 +448,7 @@ def reconstruct(
                              sparse=cfg.sparse)
     else:
         raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
-    with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar:
+    with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar, contextlib.closing(results):
         for sl, res in zip(slices, results):
             idx = valid[sl]
             for k, v in res["timings"].items():

@@ -45,7 +45,8 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
     t = report["timings_s"]
     st = report["statistics"]
     click.echo(f"reconstructed {st['valid_texels']} texels in {t['total']:.1f} s "
-               f"(ingest {t.get('ingest', 0):.1f} s, inference {t.get('inference', 0):.1f} s, fitting {t.get('fitting', 0):.1f} s)")
+               f"(ingest {t.get('ingest', 0):.1f} s, inference {t.get('inference', 0):.1f} s, fitting {t.get('fitting', 0):.1f} s"
+               + (", overlapped)" if report["config"].get("pipelined") else ")"))
     for w in report.get("warnings", []):
         click.echo(f"warning: {w}", err=True)
     click.echo(f"wrote {out}/")

@@ -499,22 +499,26 @@ def _worker_init(ctx: FitContext) -> None:
     _WORKER_CTX = ctx
 
 
-_WORKER_SHM: dict = {}  # name -> SharedMemory attached in this worker (the current call's only)
+_WORKER_SHM: dict = {}  # name -> SharedMemory attached in this worker, most recently used last
 
 
 def _shared_view(ref):
-    """The array behind ``ref = (name, shape, dtype)``, attaching its shared memory once per call."""
+    """The array behind ``ref = (name, offset, shape, dtype)``, attaching its shared memory once.
+
+    The parent reuses its blocks from call to call (``_take_block``), so a worker keeps
+    the last ``_WORKER_ATTACHED`` attached (their pages stay mapped) and lets go of older ones.
+    """
     from multiprocessing import shared_memory
 
-    name, shape, dtype = ref
-    shm = _WORKER_SHM.get(name)
+    name, offset, shape, dtype = ref
+    shm = _WORKER_SHM.pop(name, None)
     if shm is None:
-        for old in _WORKER_SHM.values():  # a new call: let go of the previous one's blocks
-            old.close()
-        _WORKER_SHM.clear()
+        while len(_WORKER_SHM) >= _WORKER_ATTACHED:
+            _WORKER_SHM.pop(next(iter(_WORKER_SHM))).close()
         # the parent owns and unlinks the block (spawned workers share its resource tracker)
-        shm = _WORKER_SHM[name] = shared_memory.SharedMemory(name=name)
-    return np.ndarray(shape, dtype=dtype, buffer=shm.buf)
+        shm = shared_memory.SharedMemory(name=name)
+    _WORKER_SHM[name] = shm
+    return np.ndarray(shape, dtype=dtype, buffer=shm.buf, offset=offset)
 
 
 def _worker_run(args):
@@ -573,13 +577,50 @@ def _release_pool(pool, shared: bool, failed: bool) -> None:
 
 
 def shutdown_pool() -> None:
-    """End the worker processes kept by ``fit_lumitexels(..., workers > 1)`` (if any)."""
+    """End the worker processes kept by ``fit_lumitexels(..., workers > 1)`` and free their shared memory."""
     global _POOL, _POOL_KEY, _POOL_USERS
     with _POOL_LOCK:
         if _POOL is not None:
             _POOL.terminate()
             _POOL.join()
         _POOL, _POOL_KEY, _POOL_USERS = None, None, 0
+    _free_blocks(keep=0)
+
+
+# The specular lumitexels reach the workers through a shared-memory block.  A block is kept for the next call
+# (a pipeline fits chunk after chunk): a fresh 400 MB block costs ~0.25 s of page faults here, a reused one 0.04 s.
+_SHM_LOCK = threading.Lock()
+_SHM_FREE: list = []
+_SHM_KEEP = 1  # blocks kept between calls
+_WORKER_ATTACHED = 2  # blocks a worker keeps mapped (calls from two threads may alternate two)
+
+
+def _take_block(nbytes: int):
+    """A shared-memory block of at least ``nbytes``: a kept one when one is large enough, else a new one."""
+    from multiprocessing import shared_memory
+
+    with _SHM_LOCK:
+        fits = [i for i, b in enumerate(_SHM_FREE) if b.size >= nbytes]
+        if fits:
+            return _SHM_FREE.pop(min(fits, key=lambda i: _SHM_FREE[i].size))
+    return shared_memory.SharedMemory(create=True, size=max(int(nbytes), 1))
+
+
+def _give_block(block) -> None:
+    """Keep ``block`` for a later call (the smallest are let go beyond ``_SHM_KEEP``)."""
+    with _SHM_LOCK:
+        _SHM_FREE.append(block)
+    _free_blocks(keep=_SHM_KEEP)
+
+
+def _free_blocks(keep: int) -> None:
+    with _SHM_LOCK:
+        _SHM_FREE.sort(key=lambda b: b.size)
+        drop = _SHM_FREE[: max(len(_SHM_FREE) - keep, 0)]
+        del _SHM_FREE[: len(drop)]
+    for block in drop:
+        block.close()
+        block.unlink()
 
 
 atexit.register(shutdown_pool)
@@ -641,8 +682,9 @@ def fit_lumitexels(
     Returns
     -------
     :class:`FitResult`; negative lumitexel values are clipped to 0 first.  With
-    ``workers > 1`` the worker processes are kept for later calls with the same
-    rig and settings (:func:`shutdown_pool` ends them).
+    ``workers > 1`` the worker processes, and the shared-memory block that carries
+    the specular lumitexels to them, are kept for later calls with the same rig and
+    settings (:func:`shutdown_pool` ends them).
 
     Raises
     ------
@@ -673,16 +715,14 @@ def fit_lumitexels(
                 meas = None if measurements_rgb is None else measurements_rgb[s:e]
                 store(s, fit_chunk(ctx, positions_mm[s:e], diffuse[s:e], specular[s:e], meas))
     else:
-        from multiprocessing import shared_memory
-
         pool, shared = _pool_for(int(workers), ctx)
         # the specular lumitexels (most of the data) go through shared memory, not pickles
         spe = np.asarray(specular, np.float32)
-        shm = shared_memory.SharedMemory(create=True, size=max(spe.nbytes, 1))
+        shm = _take_block(spe.nbytes)
         failed = True
         try:
             np.ndarray(spe.shape, np.float32, buffer=shm.buf)[...] = spe
-            ref = (shm.name, spe.shape, np.float32)
+            ref = (shm.name, 0, spe.shape, np.float32)
             tasks = (
                 (s, e, ctx.table, positions_mm[s:e], diffuse[s:e], ref, None if measurements_rgb is None else measurements_rgb[s:e])
                 for s, e in chunks
@@ -692,7 +732,6 @@ def fit_lumitexels(
             failed = False
         finally:
             _release_pool(pool, shared, failed)
-            shm.close()
-            shm.unlink()
+            _give_block(shm)
     out = {k: (v.astype(np.float32) if k in _FLOAT_FIELDS else v) for k, v in res.items()}
     return FitResult(**out)
