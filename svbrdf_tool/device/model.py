@@ -25,6 +25,12 @@ from .camera import Camera
 
 FORMAT = "svbrdf-tool/device"
 MAX_LEDS = 100_000
+#: Largest magnitudes accepted (finite values beyond them are typos or unit mix-ups; numpy would overflow on them):
+#: coordinates in mm (100 m), unnormalised normal components, LED intensities and matrix entries.
+MAX_COORD_MM = 1e5
+MAX_COMPONENT = 1e6
+MAX_INTENSITY = 1e9
+MAX_MATRIX_ENTRY = 1e7
 
 
 @dataclass(frozen=True, eq=False)
@@ -261,6 +267,15 @@ def _array(doc_leds: dict, npz, key: str, path, shape_tail, dtype, default=None,
     return a
 
 
+def _bounded(name: str, a, limit: float, path, unit: str = ""):
+    """``a`` as float64, refused with one line when any magnitude exceeds ``limit`` (or is not finite)."""
+    a = np.asarray(a, np.float64)
+    if a.size and not np.all(np.abs(a) <= limit):
+        worst = a.ravel()[np.argmax(np.where(np.isfinite(a.ravel()), np.abs(a.ravel()), np.inf))]
+        raise InputError(f"{name} holds {worst:g}{unit}; magnitudes up to {limit:g}{unit} are allowed", path)
+    return a
+
+
 def device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Device:
     """Build a :class:`Device` from a parsed, schema-valid device document."""
     try:
@@ -285,18 +300,20 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
         if not hasattr(npz, "files"):  # a plain .npy, not an archive
             raise InputError("leds.arrays must name an .npz archive", npz_path)
         npz._svbrdf_path = npz_path  # named in errors about its members (see _array)
-    pos = _array(leds, npz, "positions_mm", path, (3,), np.float64)
+    pos = _bounded("leds.positions_mm", _array(leds, npz, "positions_mm", path, (3,), np.float64), MAX_COORD_MM, path,
+                   " mm")
     n = pos.shape[0]
     if n == 0 or n > MAX_LEDS:
         raise InputError(f"device has {n} LEDs; 1 to {MAX_LEDS} are allowed", path)
     if "count" in leds and leds["count"] != n:
         raise InputError(f"leds.count is {leds['count']} but {n} LED positions are given", path)
-    normals = _array(leds, npz, "normals", path, (3,), np.float64, n=n)
+    normals = _bounded("leds.normals", _array(leds, npz, "normals", path, (3,), np.float64, n=n), MAX_COMPONENT, path)
     lengths = np.linalg.norm(normals, axis=1)
     if np.any(lengths < 1e-6):
         raise InputError("leds.normals holds a zero vector", path)
     normals = normals / lengths[:, None]
-    intensity = _array(leds, npz, "intensity", path, (3,), np.float64, default=np.ones((n, 3)), n=n)
+    intensity = _bounded("leds.intensity", _array(leds, npz, "intensity", path, (3,), np.float64, default=np.ones((n, 3)),
+                                                  n=n), MAX_INTENSITY, path)
     if np.any(intensity < 0):
         raise InputError("leds.intensity must be >= 0", path)
     groups = _array(leds, npz, "groups", path, (), np.int64, default=np.arange(n), n=n)
@@ -313,8 +330,8 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
         if ang_cos.shape != ang_val.shape or np.any(np.diff(ang_cos) <= 0):
             raise InputError("leds.angular_profile: cos must increase and match value in length", path)
     cam = doc["camera"]
-    K = np.asarray(cam["K"], float)
-    R = np.asarray(cam["R"], float)
+    K = _bounded("camera.K", cam["K"], MAX_MATRIX_ENTRY, path)
+    R = _bounded("camera.R", cam["R"], MAX_MATRIX_ENTRY, path)
     if abs(np.linalg.det(R) - 1) > 1e-3 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
         raise InputError("camera.R is not a rotation matrix", path)
     if K[0, 0] <= 0 or K[1, 1] <= 0:
@@ -324,11 +341,11 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
         height=int(cam["height"]),
         K=K,
         R=R,
-        t=np.asarray(cam["t"], float),
-        dist=np.asarray(cam.get("distortion", [0, 0, 0, 0, 0]), float),
+        t=_bounded("camera.t", cam["t"], MAX_COORD_MM, path, " mm"),
+        dist=_bounded("camera.distortion", cam.get("distortion", [0, 0, 0, 0, 0]), MAX_MATRIX_ENTRY, path),
     )
     rad = doc.get("radiometry", {})
-    cm = np.asarray(rad.get("color_matrix", np.eye(3)), float)
+    cm = _bounded("radiometry.color_matrix", rad.get("color_matrix", np.eye(3)), MAX_MATRIX_ENTRY, path)
     flat = None
     if "flat_field" in rad:
         from ..io.images import read_image
@@ -350,7 +367,7 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
         led_panel_rc=panel_rc,
         camera=camera,
         sample_size_mm=np.asarray(doc["sample"]["size_mm"], float),
-        radiometric_scale=float(rad.get("scale", 1.0)),
+        radiometric_scale=float(_bounded("radiometry.scale", rad.get("scale", 1.0), MAX_INTENSITY, path)),
         color_matrix=cm,
         angular_cos=ang_cos,
         angular_value=ang_val,

@@ -45,7 +45,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .._pools import blas_single_threaded, sigint_blocked, single_threaded_children
-from ..errors import InputError
+from ..errors import InputError, SvbrdfError
 from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
 from ..physics.lumitexel import Rig
 from .albedo import rgb_albedo
@@ -116,7 +116,7 @@ class FitConfig:
 
     @classmethod
     def accurate(cls, **overrides) -> "FitConfig":
-        """The default plus two LM iterations on every lit LED (``v > 1e-5``) and no prior floor (~10x slower).
+        """The default plus four LM iterations on every lit LED (``v > 1e-5``) and no prior floor (~11x slower).
 
         On independent per-LED noise (the synthetic benchmark) this matches the
         full-lumitexel reference's accuracy: that noise averages down over every LED,
@@ -124,7 +124,7 @@ class FitConfig:
         LEDs and do not average down, which is why the default uses a few hundred
         (see docs/fitting.md).
         """
-        return cls(**{"polish_iterations": 2, "polish_tau": 1e-5, "prior_floor_deg": 0.0, **overrides})
+        return cls(**{"polish_iterations": 4, "polish_tau": 1e-5, "prior_floor_deg": 0.0, **overrides})
 
 
 @dataclass
@@ -533,10 +533,52 @@ def _digest(a) -> str:
 
 
 def _spawn_pool(workers: int, static: FitContext):
-    import multiprocessing as mp
+    """A ``ProcessPoolExecutor`` of up to ``workers`` spawned processes (started by :func:`_submit`).
 
-    with single_threaded_children(), sigint_blocked():  # see svbrdf_tool._pools
-        return mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(static,))
+    Not a ``multiprocessing.Pool``: a Pool replaces a worker killed from outside (the
+    kernel's out-of-memory killer, say) and waits forever for the task it held, while
+    the executor fails every pending task with ``BrokenProcessPool`` (:func:`_results`).
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                               initargs=(static,))
+
+
+def _submit(ex, tasks) -> set:
+    """Submit ``_worker_run`` for each task.  A spawn-context executor starts a worker inside any
+    ``submit`` that finds none idle, so every submit runs where children start single-threaded
+    and without SIGINT (svbrdf_tool._pools)."""
+    with single_threaded_children(), sigint_blocked():
+        return {ex.submit(_worker_run, t) for t in tasks}
+
+
+def _end_pool(ex) -> None:
+    """End the executor ``ex`` now: queued tasks cancelled, workers killed (a running task is abandoned)."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in procs:
+        proc.join(timeout=10)
+
+
+def _results(ex, tasks):
+    """``(start, part)`` of each task as the workers finish them; one :class:`SvbrdfError` if a worker died."""
+    from concurrent.futures import FIRST_COMPLETED, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        futures = _submit(ex, tasks)
+        while futures:
+            done, futures = wait(futures, return_when=FIRST_COMPLETED)
+            for f in done:
+                yield f.result()
+    except BrokenProcessPool:
+        raise SvbrdfError("a fitting worker process ended abruptly (killed by the system, e.g. for lack of memory?); "
+                          "try fewer --workers or a smaller --chunk") from None
 
 def _pool_for(workers: int, ctx: FitContext):
     """``(pool, shared)``: a process pool for ``ctx`` (its interpolation table travels with each task).
@@ -558,8 +600,7 @@ def _pool_for(workers: int, ctx: FitContext):
         if _POOL is not None and _POOL_USERS > 0:
             return _spawn_pool(workers, static), False
         if _POOL is not None:
-            _POOL.terminate()
-            _POOL.join()
+            _end_pool(_POOL)
         _POOL, _POOL_KEY, _POOL_USERS = _spawn_pool(workers, static), key, 1
         return _POOL, True
 
@@ -567,8 +608,7 @@ def _pool_for(workers: int, ctx: FitContext):
 def _release_pool(pool, shared: bool, failed: bool) -> None:
     global _POOL_USERS
     if not shared:
-        pool.terminate()
-        pool.join()
+        _end_pool(pool)
         return
     with _POOL_LOCK:
         _POOL_USERS -= 1
@@ -581,8 +621,7 @@ def shutdown_pool() -> None:
     global _POOL, _POOL_KEY, _POOL_USERS
     with _POOL_LOCK:
         if _POOL is not None:
-            _POOL.terminate()
-            _POOL.join()
+            _end_pool(_POOL)
         _POOL, _POOL_KEY, _POOL_USERS = None, None, 0
     _free_blocks(keep=0)
 
@@ -727,7 +766,7 @@ def fit_lumitexels(
                 (s, e, ctx.table, positions_mm[s:e], diffuse[s:e], ref, None if measurements_rgb is None else measurements_rgb[s:e])
                 for s, e in chunks
             )
-            for start, part in pool.imap_unordered(_worker_run, tasks):
+            for start, part in _results(pool, tasks):
                 store(start, part)
             failed = False
         finally:

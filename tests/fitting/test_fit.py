@@ -292,3 +292,78 @@ def test_small_device_and_empty_input():
     r = fit_lumitexels(rig, p["pos"], dg, sp)
     e = errors(r, p)
     assert np.median(e["normal"]) < 0.1 and np.median(e["alpha"]) < 0.02
+
+
+def test_a_dead_worker_is_an_error_not_a_hang():
+    """A pool worker killed from outside (as by the OOM killer) ends the call with one SvbrdfError; the next call works."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from svbrdf_tool.device import load_device
+    from svbrdf_tool.errors import SvbrdfError
+    from svbrdf_tool.fitting import fit as fit_mod
+    from svbrdf_tool.fitting import shutdown_pool
+    from svbrdf_tool.physics import Rig
+
+    rig = Rig.from_device(load_device("builtin:lightstage-mini"))
+    p = random_texels(2000, seed=5)
+    dg, sp = render(rig, p)
+    pos, dg, sp = np.tile(p["pos"], (20, 1)), np.tile(dg, (20, 1)), np.tile(sp, (20, 1))  # 40,000 texels of work
+    shutdown_pool()
+    killed = []
+
+    def kill_one():
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:
+            pool = fit_mod._POOL
+            procs = list((getattr(pool, "_processes", None) or {}).values()) if pool is not None else []
+            if procs:
+                time.sleep(1.5)  # the pool has started and is fitting
+                os.kill(procs[0].pid, signal.SIGKILL)
+                killed.append(procs[0].pid)
+                return
+            time.sleep(0.05)
+
+    th = threading.Thread(target=kill_one)
+    th.start()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(SvbrdfError, match="worker process ended abruptly"):
+            fit_lumitexels(rig, pos, dg, sp, workers=2)
+        assert time.monotonic() - t0 < 120
+    finally:
+        th.join()
+    assert killed and fit_mod._POOL is None  # the broken pool was let go
+    try:
+        r = fit_lumitexels(rig, p["pos"][:600], dg[:600], sp[:600], workers=2)  # a fresh pool
+        assert np.all(np.isfinite(r.normal))
+    finally:
+        shutdown_pool()
+
+
+def test_pool_workers_all_start_single_threaded():
+    """Every worker starts inside single_threaded_children (one BLAS thread): read from their environments (Linux)."""
+    from pathlib import Path
+
+    from svbrdf_tool.device import load_device
+    from svbrdf_tool.fitting import fit as fit_mod
+    from svbrdf_tool.fitting import shutdown_pool
+    from svbrdf_tool.physics import Rig
+
+    if not Path("/proc/self/environ").exists():
+        pytest.skip("needs /proc")
+    rig = Rig.from_device(load_device("builtin:lightstage-mini"))
+    p = random_texels(1200, seed=6)
+    dg, sp = render(rig, p)
+    shutdown_pool()
+    try:
+        fit_lumitexels(rig, p["pos"], dg, sp, workers=3)
+        procs = list(fit_mod._POOL._processes.values())
+        assert 1 <= len(procs) <= 3  # started on demand, at most the number asked for
+        for proc in procs:
+            env = Path(f"/proc/{proc.pid}/environ").read_bytes().split(b"\0")
+            assert b"OPENBLAS_NUM_THREADS=1" in env and b"OMP_NUM_THREADS=1" in env
+    finally:
+        shutdown_pool()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -108,15 +109,11 @@ EDGE_NUMBERS = st.sampled_from([2**63, -2**63 - 1, 2**70, 2**1100, -(2**1100), -
                                  float("nan"), float("inf"), float("-inf"), True, 0.5, "1"]) | st.integers() | st.floats()
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # 1e308 coordinates load (see docstring)
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # an absurd magnitude is refused before numpy can overflow
 @SETTINGS
 @given(data=st.data())
 def test_any_number_replaced_by_an_edge_value(base, tmp_path, data):
-    """Numbers are most of a device file: each numeric leaf gets huge, tiny, negative, non-finite or mistyped values.
-
-    (Finite but absurd magnitudes such as 1e308 mm still load, with numpy overflow warnings
-    in the normalisation and the fingerprint: the schema has no bounds on coordinates.)
-    """
+    """Numbers are most of a device file: each numeric leaf gets huge, tiny, negative, non-finite or mistyped values."""
     d, doc = base
     leaves = [p for p in _paths(doc) if p and isinstance(_get(doc, p), (int, float)) and not isinstance(_get(doc, p), bool)]
     mutated = copy.deepcopy(doc)
@@ -125,6 +122,20 @@ def test_any_number_replaced_by_an_edge_value(base, tmp_path, data):
     f = tmp_path / "device.json"
     f.write_text(json.dumps(mutated, allow_nan=True))
     _loads_or_one_line_error(f)
+
+
+@pytest.mark.parametrize("where, value, named", [
+    (("leds", "positions_mm", 0, 2), 1e308, "leds.positions_mm holds 1e+308 mm; magnitudes up to 100000 mm"),
+    (("leds", "normals", 1, 0), -2e7, "leds.normals holds -2e+07"),
+    (("camera", "t", 2), 3e5, "camera.t holds 300000 mm"),
+    (("camera", "K", 0, 0), 1e300, "camera.K holds 1e+300"),
+])
+def test_absurd_magnitudes_are_refused_by_name(base, tmp_path, where, value, named):
+    d, doc = base
+    f = tmp_path / "device.json"
+    f.write_text(json.dumps(_set(copy.deepcopy(doc), where, value)))
+    with pytest.raises(SvbrdfError, match=re.escape(named)):
+        load_device(f)
 
 
 @SETTINGS
