@@ -4,7 +4,7 @@ The same texels -- random DESIGN.md parameters on lightstage-12288, lumitexels
 rendered by the shared physics with 2 % multiplicative noise -- are fitted by
 
 - ``fit_lumitexels`` (the batched fitter) with the default configuration and the
-  ``accurate`` preset (plus two iterations on every lit LED), on all texels,
+  ``accurate`` preset (plus four iterations on every lit LED), on all texels,
   with ``--workers`` processes (cold: first call, with pool start and table
   build; warm: a second call) and with one process;
 - the reference (scipy L-BFGS-B per texel on the whole lumitexel, Kang et al.;

@@ -267,3 +267,25 @@ def fit_diffuse(A, u, cone, y, wo, first_tilt_deg: float = 40.0, floor: float = 
     inv_rho2 = np.where(ok, 1.0 / np.where(ok, rho, 1.0) ** 2, 0.0)
     cov = (s2 * inv_rho2)[:, None, None] * np.matmul(np.matmul(P, np.linalg.inv(H)), P)
     return DiffuseFit(n, rho, cov, cost, used, ok)
+
+
+def rho_d_at(A, u, cone, y, normal, margin_deg: float = MARGINS_DEG[-1], floor: float = 1e-9):
+    """Gray ``rho_d`` of diffuse lumitexels ``y`` (N, G) at given unit normals (N, 3): ``(rho_d, ok)``.
+
+    The albedo that goes with the normal a texel reports: after the specular fit has
+    moved the normal away from :func:`fit_diffuse`'s, the diffuse lumitexel is matched
+    again at the final one.  One unknown per texel, in log space as the lobe fit (the
+    noise is multiplicative): ``log rho_d`` is the mean over the fully lit groups of
+    ``log(y_G / (A_G . n))``, the exact value on noise-free data.  ``ok`` is False
+    where no group is fully lit with ``margin_deg`` to spare (keep the previous value).
+    """
+    y = np.asarray(y, np.float64)
+    n = np.asarray(normal, np.float64)
+    lit = y > (floor * y.max(axis=1))[:, None]
+    m = np.radians(margin_deg)
+    an = np.matmul(A, n[:, :, None])[:, :, 0]
+    use = lit & (np.matmul(u, n[:, :, None])[:, :, 0] > np.sin(cone) * np.cos(m) + np.cos(cone) * np.sin(m)) & (an > 0)
+    ratio = np.where(use, np.log(np.where(use, y, 1.0) / np.where(use, an, 1.0)), 0.0)
+    count = use.sum(axis=1)
+    ok = count > 0
+    return np.where(ok, np.exp(ratio.sum(axis=1) / np.maximum(count, 1)), 0.0), ok

@@ -49,7 +49,7 @@ from ..errors import InputError, SvbrdfError
 from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
 from ..physics.lumitexel import Rig
 from .albedo import rgb_albedo
-from .diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis
+from .diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis, rho_d_at
 from .forward import gathered_light_geometry, orthonormal_frame, specular_local, to_local
 from .init import ALPHA_START, closed_form_lobe
 from .leds import LedTables, Selection, lit_leds, select_leds
@@ -467,6 +467,10 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
     status |= np.where(no_signal, NO_SIGNAL, 0).astype(np.uint8)
     t, b, n, ax, ay = canonical_frame(frame, ax, ay, cfg.iso_tolerance)
     rho_d = np.where(dfit.ok, dfit.rho_d, 0.0)
+    moved = np.flatnonzero(dfit.ok & has_spec & ~no_signal)  # the lobe fit moved the normal: rho_d at the final one
+    if moved.size:
+        r, ok = rho_d_at(A[moved], u[moved], cone[moved], diffuse[moved], n[moved])
+        rho_d[moved] = np.where(ok, r, rho_d[moved])
     rho_s = np.where(no_signal, 0.0, rho_s)
     out.update(normal=n, tangent=t, ax=ax, ay=ay, rho_d_gray=rho_d, rho_s_gray=rho_s)
     out["diffuse_residual_rms"] = np.sqrt(dfit.cost / np.maximum(dfit.n_used, 1))

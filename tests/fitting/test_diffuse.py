@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from svbrdf_tool.fitting.diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis
+from svbrdf_tool.fitting.diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis, rho_d_at
 from svbrdf_tool.physics import view_direction
 from svbrdf_tool.fitting.synthetic import angle_deg, random_texels, render
 
@@ -68,6 +68,24 @@ def test_noisy_normal_error_matches_its_covariance(rig32, rig64, case):
     ratio = np.median(err) / np.median(sigma)  # ~0.83 for a 2-D Gaussian (median radius / RMS radius)
     assert 0.6 < ratio < 1.1
     np.testing.assert_allclose(np.median(np.abs(fit.rho_d / p["rho_d"] - 1)), 0.0015, atol=0.0015)
+
+
+def test_rho_d_at_a_given_normal(rig32, rig64, case):
+    """Exact on noise-free data at the true normal; with 2 % noise and a better normal than the diffuse fit's
+    (the lobe fit's, here the truth), one unknown per texel beats the 3-unknown solve's albedo."""
+    p, layout, (A, u, cone) = case
+    dg, _ = render(rig64, p)
+    rho, ok = rho_d_at(A, u, cone, dg, p["normal"])
+    assert ok.all()
+    np.testing.assert_allclose(rho, p["rho_d"], rtol=1e-5)
+    dg, _ = render(rig64, p, noise=0.02, seed=4)
+    fit = fit_diffuse(A, u, cone, dg, view_direction(rig64, p["pos"]))
+    rho, ok = rho_d_at(A, u, cone, dg, p["normal"])
+    e_at = np.median(np.abs(rho / p["rho_d"] - 1))
+    e_fit = np.median(np.abs(fit.rho_d / p["rho_d"] - 1))
+    assert ok.all() and e_at < 0.9 * e_fit
+    dark = rho_d_at(A[:2], u[:2], cone[:2], np.zeros((2, A.shape[1])), p["normal"][:2])
+    assert not dark[1].any() and np.all(dark[0] == 0)
 
 
 def test_dark_texel_is_flagged(rig32, rig64, case):
