@@ -13,7 +13,9 @@ Per texel (DESIGN.md sections 3 and 5; Ma et al. 2021, runtime section):
    with the diffuse normal as a Gaussian prior (its least-squares covariance,
    widened by ``prior_floor_deg`` for disagreement between the two lumitexels);
    optionally (:meth:`FitConfig.accurate`) a last stage on every lit LED;
-5. the canonical frame (below), then RGB albedos against the measurements
+5. gray ``rho_d`` again at the final normal where the lobe fit moved it
+   (:func:`.diffuse.rho_d_at`, log space: the albedo that goes with the reported normal);
+6. the canonical frame (below), then RGB albedos against the measurements
    (:mod:`.albedo`) when they are given.
 
 Canonical output: ``ax >= ay`` always, the tangent along ``ax`` (the direction
