@@ -250,7 +250,8 @@ class ChunkProcessor:
         With ``workers > 1`` the fit of one chunk runs (its pool does the work; a
         thread here waits on it) while this thread decodes the next chunk, so the
         cores do not idle through the stages' serial parts: ~10 % less wall time at
-        1024² on the 2-core machine (docs/performance.md).  The results are those of
+        1024² on the 2-core machine (docs/performance.md); the first chunk's fit, which
+        starts the pool, runs alone.  The results are those of
         ``self(*chunk)`` exactly.  Two specular buffers alternate (one being fitted,
         one being decoded).  With ``workers == 1`` the chunks run one after the other.
         """
@@ -270,6 +271,9 @@ class ChunkProcessor:
                     if buffers[slot] is None or buffers[slot].shape[0] < n:
                         buffers[slot] = np.empty((n, self.plan.n_leds), np.float32)
                 inferred = self.infer_stage(gray, positions_mm, specular_out=buffers[slot])
+                if i == 0:  # the first fit starts the pool's workers: here, with no other thread running
+                    yield self.fit_stage(inferred, positions_mm, rgb)
+                    continue
                 if pending is not None:
                     yield pending.result()
                 pending = ex.submit(self.fit_stage, inferred, positions_mm, rgb)

@@ -553,9 +553,17 @@ def _spawn_pool(workers: int, static: FitContext):
 
 
 def _submit(ex, tasks) -> set:
-    """Submit ``_worker_run`` for each task.  A spawn-context executor starts a worker inside any
-    ``submit`` that finds none idle, so every submit runs where children start single-threaded
-    and without SIGINT (svbrdf_tool._pools)."""
+    """Submit ``_worker_run`` for each task.
+
+    A spawn-context executor starts a worker inside any ``submit`` that finds none idle,
+    so until all its workers exist the submits run where children start single-threaded
+    and without SIGINT (svbrdf_tool._pools).  That context sets environment variables of
+    this process, which is not safe beside other threads that read the environment from
+    C, so once the pool is full (every later call) it is left out.
+    """
+    procs, most = getattr(ex, "_processes", None), getattr(ex, "_max_workers", None)
+    if procs is not None and most is not None and len(procs) >= most:
+        return {ex.submit(_worker_run, t) for t in tasks}
     with single_threaded_children(), sigint_blocked():
         return {ex.submit(_worker_run, t) for t in tasks}
 
