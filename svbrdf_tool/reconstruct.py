@@ -281,8 +281,12 @@ class ChunkProcessor:
                 done, pending = pending, None
                 yield done.result()
         finally:
-            if pending is not None:  # stopped early (an error, Ctrl-C): let the running fit end before the pool is touched
-                pending.cancel() or pending.exception()
+            if pending is not None:  # stopped early (an error, Ctrl-C): end the running fit now, then wait for it
+                if not pending.done():
+                    from .fitting import shutdown_pool
+
+                    shutdown_pool()  # its workers ignore SIGINT: without this a Ctrl-C would wait for the chunk
+                pending.exception()
             ex.shutdown(wait=True)
 
     def infer_stage(self, gray, positions_mm, specular_out=None) -> dict:
@@ -325,7 +329,7 @@ class ChunkProcessor:
             "roughness": np.stack([fit.ax, fit.ay], -1),
             "rho_d": fit.rho_d_rgb, "rho_s": fit.rho_s_rgb,
             "expert": e.astype(np.int32), "gate": out["gate"],
-            "cost": np.zeros(len(gray), np.float32) if cost is None else cost,
+            "cost": np.zeros(len(positions_mm), np.float32) if cost is None else cost,
             "counts": counts, "lum_sum": lum_sum, "lum_counts": lum_counts,
             "sparse": sparse_stats,
             "timings": {"inference": inferred["seconds"], "fitting": t2 - t1},

@@ -6,6 +6,8 @@ what the plain chunk-by-chunk path gives.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -47,6 +49,26 @@ def test_pipelined_results_equal_the_chunk_by_chunk_results(chunks):
                   "lum_sum", "lum_counts", "status_counts"):
             assert np.array_equal(a[k], b[k]), k
         assert a["sparse"] == b["sparse"]
+
+
+def test_a_buffer_is_not_overwritten_while_its_fit_reads_it(chunks, monkeypatch):
+    """Each fit sees its chunk's specular lumitexels unchanged until it ends (the next chunk goes to the other buffer)."""
+    parts = chunks[-1]
+    proc = _processor(chunks, workers=2)
+    plain = proc.fit_stage
+    changed = []
+
+    def slow_fit(inferred, positions_mm, rgb):
+        spec = inferred["out"]["specular"]
+        before = spec.copy()
+        time.sleep(0.3)  # the next chunk is decoded meanwhile
+        res = plain(inferred, positions_mm, rgb)
+        changed.append(not np.array_equal(spec, before))
+        return res
+
+    monkeypatch.setattr(proc, "fit_stage", slow_fit)
+    list(proc.pipelined(iter(parts + parts)))
+    assert len(changed) == 2 * len(parts) and not any(changed)
 
 
 def test_pipelined_with_one_worker_runs_the_chunks_in_turn(chunks):

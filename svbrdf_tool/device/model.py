@@ -326,7 +326,7 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
     ang_cos = ang_val = None
     if "angular_profile" in leds:
         ang_cos = np.asarray(leds["angular_profile"]["cos"], float)
-        ang_val = np.asarray(leds["angular_profile"]["value"], float)
+        ang_val = _bounded("leds.angular_profile.value", leds["angular_profile"]["value"], MAX_INTENSITY, path)
         if ang_cos.shape != ang_val.shape or np.any(np.diff(ang_cos) <= 0):
             raise InputError("leds.angular_profile: cos must increase and match value in length", path)
     cam = doc["camera"]

@@ -497,12 +497,14 @@ _POOL_USERS = 0
 _POOL_LOCK = threading.Lock()
 
 
-def _worker_init(ctx: FitContext) -> None:
+def _worker_init(ctx: FitContext, started=None) -> None:
     global _WORKER_CTX
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it ends the pool (shutdown_pool)
     _WORKER_CTX = ctx
+    if started is not None:  # hold every worker until all have started (see _spawn_pool)
+        started.wait(timeout=120)
 
 
 _WORKER_SHM: dict = {}  # name -> SharedMemory attached in this worker, most recently used last
@@ -538,45 +540,50 @@ def _digest(a) -> str:
     return "-" if a is None else hashlib.sha1(np.ascontiguousarray(a).tobytes()).hexdigest()
 
 
+def _worker_ready() -> None:
+    """A no-op task: one per worker makes the executor start them all (see :func:`_spawn_pool`)."""
+
+
 def _spawn_pool(workers: int, static: FitContext):
-    """A ``ProcessPoolExecutor`` of up to ``workers`` spawned processes (started by :func:`_submit`).
+    """A ``ProcessPoolExecutor`` of ``workers`` spawned processes, all started before this returns.
 
     Not a ``multiprocessing.Pool``: a Pool replaces a worker killed from outside (the
     kernel's out-of-memory killer, say) and waits forever for the task it held, while
     the executor fails every pending task with ``BrokenProcessPool`` (:func:`_results`).
+
+    A spawn-context executor starts a worker inside a ``submit`` that finds none idle,
+    so one no-op task per worker is submitted here, inside the block where children
+    start single-threaded and without SIGINT (svbrdf_tool._pools).  Each worker's
+    initializer waits at a barrier until all have started, so none can become idle (and
+    spare a later submit its start) before the last one exists; later submits, made
+    beside other threads, then start nothing and change no environment variable.
     """
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                               initargs=(static,))
-
-
-def _submit(ex, tasks) -> set:
-    """Submit ``_worker_run`` for each task.
-
-    A spawn-context executor starts a worker inside any ``submit`` that finds none idle,
-    so until all its workers exist the submits run where children start single-threaded
-    and without SIGINT (svbrdf_tool._pools).  That context sets environment variables of
-    this process, which is not safe beside other threads that read the environment from
-    C, so once the pool is full (every later call) it is left out.
-    """
-    procs, most = getattr(ex, "_processes", None), getattr(ex, "_max_workers", None)
-    if procs is not None and most is not None and len(procs) >= most:
-        return {ex.submit(_worker_run, t) for t in tasks}
+    context = mp.get_context("spawn")
+    started = context.Barrier(workers)
+    ex = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=(static, started))
     with single_threaded_children(), sigint_blocked():
-        return {ex.submit(_worker_run, t) for t in tasks}
+        for _ in range(workers):
+            ex.submit(_worker_ready)
+    return ex
 
 
 def _end_pool(ex) -> None:
-    """End the executor ``ex`` now: queued tasks cancelled, workers killed (a running task is abandoned)."""
+    """End the executor ``ex`` now: workers killed (running tasks abandoned), then shut down.
+
+    Killing first makes the executor fail every pending task with ``BrokenProcessPool``,
+    so another thread waiting on the same pool gets an error, never a hang (cancelled
+    futures would leave its ``wait`` waiting).
+    """
     procs = list((getattr(ex, "_processes", None) or {}).values())
-    ex.shutdown(wait=False, cancel_futures=True)
     for proc in procs:
         if proc.is_alive():
             proc.terminate()
     for proc in procs:
         proc.join(timeout=10)
+    ex.shutdown(wait=False)
 
 
 def _results(ex, tasks):
@@ -585,14 +592,19 @@ def _results(ex, tasks):
     from concurrent.futures.process import BrokenProcessPool
 
     try:
-        futures = _submit(ex, tasks)
+        futures = {ex.submit(_worker_run, t) for t in tasks}
         while futures:
             done, futures = wait(futures, return_when=FIRST_COMPLETED)
             for f in done:
                 yield f.result()
     except BrokenProcessPool:
-        raise SvbrdfError("a fitting worker process ended abruptly (killed by the system, e.g. for lack of memory?); "
-                          "try fewer --workers or a smaller --chunk") from None
+        raise SvbrdfError("a fitting worker process ended abruptly (killed by the system, e.g. for lack of memory, "
+                          "or ended with a failed or interrupted call sharing the pool); try fewer --workers or a "
+                          "smaller --chunk") from None
+    except RuntimeError as e:  # submit to a pool that another thread's failed call has just shut down
+        if "shutdown" not in str(e):
+            raise
+        raise SvbrdfError("the fitting pool was ended by a failed or interrupted call sharing it") from None
 
 def _pool_for(workers: int, ctx: FitContext):
     """``(pool, shared)``: a process pool for ``ctx`` (its interpolation table travels with each task).

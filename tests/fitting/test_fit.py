@@ -310,7 +310,7 @@ def test_a_dead_worker_is_an_error_not_a_hang():
     rig = Rig.from_device(load_device("builtin:lightstage-mini"))
     p = random_texels(2000, seed=5)
     dg, sp = render(rig, p)
-    pos, dg, sp = np.tile(p["pos"], (20, 1)), np.tile(dg, (20, 1)), np.tile(sp, (20, 1))  # 40,000 texels of work
+    pos, dg, sp = np.tile(p["pos"], (40, 1)), np.tile(dg, (40, 1)), np.tile(sp, (40, 1))  # 80,000 texels: ~12 s here
     shutdown_pool()
     killed = []
 
@@ -319,8 +319,8 @@ def test_a_dead_worker_is_an_error_not_a_hang():
         while time.monotonic() - t0 < 60:
             pool = fit_mod._POOL
             procs = list((getattr(pool, "_processes", None) or {}).values()) if pool is not None else []
-            if procs:
-                time.sleep(1.5)  # the pool has started and is fitting
+            if len(procs) == 2:
+                time.sleep(0.5)  # both workers exist (the pool holds them until all have started): it is fitting
                 os.kill(procs[0].pid, signal.SIGKILL)
                 killed.append(procs[0].pid)
                 return
@@ -343,8 +343,12 @@ def test_a_dead_worker_is_an_error_not_a_hang():
         shutdown_pool()
 
 
-def test_pool_workers_all_start_single_threaded():
-    """Every worker starts inside single_threaded_children (one BLAS thread): read from their environments (Linux)."""
+def test_pool_workers_all_start_single_threaded(monkeypatch):
+    """Every worker starts inside single_threaded_children (one BLAS thread): read from their environments (Linux).
+
+    The parent asks for 4 threads, so a worker started outside the block would show it; 2 texels for 3 workers
+    (fewer tasks than workers) must still start all three, so that no later call starts one beside other threads.
+    """
     from pathlib import Path
 
     from svbrdf_tool.device import load_device
@@ -358,12 +362,57 @@ def test_pool_workers_all_start_single_threaded():
     p = random_texels(1200, seed=6)
     dg, sp = render(rig, p)
     shutdown_pool()
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "4")
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
     try:
-        fit_lumitexels(rig, p["pos"], dg, sp, workers=3)
+        fit_lumitexels(rig, p["pos"][:600], dg[:600], sp[:600], workers=3, config=FitConfig(chunk=300))
+        for _ in range(2):  # later calls start nothing
+            fit_lumitexels(rig, p["pos"], dg, sp, workers=3)
         procs = list(fit_mod._POOL._processes.values())
-        assert 1 <= len(procs) <= 3  # started on demand, at most the number asked for
+        assert len(procs) == 3
         for proc in procs:
             env = Path(f"/proc/{proc.pid}/environ").read_bytes().split(b"\0")
             assert b"OPENBLAS_NUM_THREADS=1" in env and b"OMP_NUM_THREADS=1" in env
+    finally:
+        shutdown_pool()
+    import os
+
+    assert os.environ["OPENBLAS_NUM_THREADS"] == "4"  # the parent's own settings are restored
+
+
+def test_a_failed_call_does_not_hang_another_thread_sharing_the_pool():
+    """Thread A's bad input ends the shared pool; thread B, fitting on it meanwhile, ends too (result or one error)."""
+    import threading
+    import time
+
+    from svbrdf_tool.device import load_device
+    from svbrdf_tool.errors import SvbrdfError
+    from svbrdf_tool.fitting import shutdown_pool
+    from svbrdf_tool.physics import Rig
+
+    rig = Rig.from_device(load_device("builtin:lightstage-mini"))
+    p = random_texels(2000, seed=5)
+    dg, sp = render(rig, p)
+    big = [np.tile(a, (10, 1)) for a in (p["pos"], dg, sp)]
+    bad = big[1].copy()
+    bad[15000] = np.nan  # found by the worker that gets that task, after a few seconds of fitting
+    fit_lumitexels(rig, p["pos"][:600], dg[:600], sp[:600], workers=2)  # the shared pool is up
+    seen = {}
+
+    def other():
+        time.sleep(0.5)
+        try:
+            seen["B"] = fit_lumitexels(rig, p["pos"], dg, sp, workers=2).normal.shape[0]
+        except SvbrdfError as e:
+            seen["B"] = str(e)
+
+    th = threading.Thread(target=other, daemon=True)
+    th.start()
+    try:
+        with pytest.raises(InputError, match="NaN"):
+            fit_lumitexels(rig, big[0], bad, big[2], workers=2)
+        th.join(timeout=120)
+        assert not th.is_alive(), "the other thread's call hangs"
+        assert seen["B"] == 2000 or "pool" in seen["B"]
     finally:
         shutdown_pool()
