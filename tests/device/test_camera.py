@@ -106,7 +106,9 @@ def test_agrees_with_opencv(cam):
     # and the inverse: OpenCV's undistortPoints gives the normalised ray directions in the camera frame
     pix = _pixel_grid(camera, 9)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-    norm = cv2.undistortPointsIter(pix.reshape(-1, 1, 2), camera.K, camera.dist, np.eye(3), np.eye(3), criteria)
+    # OpenCV 4 has the iteration criteria in undistortPointsIter; OpenCV 5 folded them into undistortPoints
+    undistort = getattr(cv2, "undistortPointsIter", None) or cv2.undistortPoints
+    norm = undistort(pix.reshape(-1, 1, 2), camera.K, camera.dist, R=np.eye(3), P=np.eye(3), criteria=criteria)
     norm = norm.reshape(-1, 2)
     d_cam = np.concatenate([norm, np.ones((len(norm), 1))], 1) @ camera.R
     d_cam /= np.linalg.norm(d_cam, axis=1, keepdims=True)
