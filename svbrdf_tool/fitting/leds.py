@@ -64,7 +64,7 @@ def farthest_point_subset(positions: np.ndarray, n: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Windows:
-    """For each LED, the LEDs within ``radius_mm`` of it (itself included), as CSR lists."""
+    """For each LED, the LEDs within ``radius_mm`` of it (itself included), as CSR lists in ascending order."""
 
     ptr: np.ndarray
     idx: np.ndarray
@@ -72,7 +72,7 @@ class Windows:
 
     @classmethod
     def build(cls, tree, positions: np.ndarray, radius_mm: float) -> "Windows":
-        lists = tree.query_ball_point(positions, radius_mm)
+        lists = tree.query_ball_point(positions, radius_mm, return_sorted=True)  # ascending LEDs per list
         lengths = np.fromiter((len(x) for x in lists), np.int64, len(lists))
         ptr = np.zeros(len(lists) + 1, np.int64)
         np.cumsum(lengths, out=ptr[1:])
@@ -166,6 +166,46 @@ def _slots(N, r, c, k, fill):
     return idx, valid, keep
 
 
+def _restricted_scores(yb, pk, tables: LedTables, coarse_pos, k_core: int, tau: float):
+    """The spread scores of one block of rows on its candidates only (``restrict``).
+
+    The candidates of a row are the window of its peak ``pk`` and the coarse LEDs (a
+    window holds ~160 LEDs and the coarse subset L/16 on lightstage-12288: ~930 of
+    12,288), so this reads ~8 % of the values the dense scores would.  Returns the
+    window's scores as pairs ``(wr, wl, ws)`` (row-major, ascending LEDs per row) and the
+    coarse LEDs' scores as an (n, C) array, zero where the coarse LED lies in the row's
+    window (its score is among the pairs).  Every score is that of the dense definition
+    (same float32 operations).
+    """
+    n, L = yb.shape
+    rows = np.arange(n)
+    inv = (1 / np.maximum(yb[rows, pk], 1e-30)).astype(yb.dtype)
+
+    def scores(v):  # v relative to the peak, in [0, 1]
+        sc = np.sqrt(v)
+        sc -= v
+        sc[v <= tau] = 0
+        return sc
+
+    wr, wl = tables.window.gather(pk)
+    wkey = wr * L + wl
+    ws = scores(np.take(yb, wkey) * inv[wr])
+    cs = scores(yb[:, tables.coarse] * inv[:, None])
+    cs *= np.float32(tables.n_leds / tables.coarse.size)  # a coarse LED outside the window stands for those around it
+    cj = coarse_pos[wl]
+    inside = cj >= 0
+    cs[wr[inside], cj[inside]] = 0
+    # no spread picks in the core
+    nb = tables.neighbours[pk, :k_core]
+    cn = coarse_pos[nb]
+    cs[np.nonzero(cn >= 0)[0], cn[cn >= 0]] = 0
+    core = (rows[:, None] * L + nb).ravel()
+    if wkey.size:
+        at = np.minimum(np.searchsorted(wkey, core), wkey.size - 1)
+        ws[at[wkey[at] == core]] = 0
+    return wr, wl, ws, cs
+
+
 def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[int, ...], tau: float,
                 restrict: bool = False):
     """Nested LED subsets per texel, one per entry of ``k_spread``.
@@ -193,6 +233,9 @@ def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[i
     peak = np.empty(N, np.int64)
     p = [np.empty(N, np.float32) for _ in k_spread]
     picks_r, picks_c, picks_s = [], [], []
+    if restrict:
+        coarse_pos = np.full(L, -1, np.int64)
+        coarse_pos[tables.coarse] = np.arange(tables.coarse.size)
     # rows in blocks whose (rows, L) temporaries stay in the CPU cache (measured 2-3x faster than whole chunks)
     step = max(1, SELECT_BLOCK_VALUES // max(L, 1))
     for s0 in range(0, N, step):
@@ -201,17 +244,27 @@ def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[i
         rows = np.arange(n)
         pk = np.argmax(yb, axis=1)
         peak[s0:s0 + n] = pk
+        if restrict:  # on the candidates only (same scores and picks as the dense form below)
+            wr, wl, ws, cs = _restricted_scores(yb, pk, tables, coarse_pos, k_core, tau)
+            total = np.bincount(wr, weights=ws, minlength=n) + cs.sum(axis=1, dtype=np.float64)
+            total = np.maximum(total, 1e-30)
+            for pi, k in zip(p, k_spread):
+                pi[s0:s0 + n] = (int(k) / total).astype(np.float32)
+            pw = np.flatnonzero(np.less(prio[wl], ws * p[-1][s0:s0 + n][wr]))
+            cr, cj = np.divmod(np.flatnonzero(np.less(prio[tables.coarse][None, :], cs * p[-1][s0:s0 + n, None])),
+                               cs.shape[1])
+            r = np.concatenate([wr[pw], cr])
+            c = np.concatenate([wl[pw], tables.coarse[cj]])
+            sc = np.concatenate([ws[pw], cs[cr, cj]])
+            order = np.argsort(r * L + c, kind="stable")  # row-major, as the dense form
+            picks_r.append(r[order] + s0)
+            picks_c.append(c[order])
+            picks_s.append(sc[order])
+            continue
         v = yb * (1 / np.maximum(yb[rows, pk], 1e-30)).astype(y.dtype)[:, None]  # relative to the peak, in [0, 1]
         score = np.sqrt(v)
         score -= v  # sqrt(v) - v: the normal's Fisher information per LED of a GGX lobe (see module docstring)
         score[v <= tau] = 0
-        if restrict:
-            window = tables.window_mask(pk)
-            outside = ~window
-            outside[:, tables.coarse] = False
-            score[outside] = 0
-            tail = ~window[:, tables.coarse]  # coarse LEDs outside the window stand for the LEDs around them
-            score[:, tables.coarse] *= np.where(tail, np.float32(tables.n_leds / tables.coarse.size), np.float32(1))
         score[rows[:, None], tables.neighbours[pk, :k_core]] = 0
         total = np.maximum(score.sum(axis=1, dtype=np.float64), 1e-30)
         for pi, k in zip(p, k_spread):

@@ -39,6 +39,49 @@ def test_subsets_are_nested_cover_the_lobe_and_are_deterministic(rig32, rig64, r
             assert 0.5 * min(n_cand, 256) <= len(f) <= 256
 
 
+def _dense_restricted_picks(y, tables, k_core, k, tau):
+    """The restricted spread's definition on all LEDs at once (the reference): per-row picks as sets."""
+    N, L = y.shape
+    peak = np.argmax(y, axis=1)
+    v = y / np.maximum(y[np.arange(N), peak], 1e-30)[:, None]
+    score = (np.sqrt(v) - v).astype(np.float64)
+    score[v <= tau] = 0
+    window = tables.window_mask(peak)
+    score[~tables.candidates(peak)] = 0
+    tail = np.zeros_like(window)
+    tail[:, tables.coarse] = ~window[:, tables.coarse]
+    score[tail] *= L / tables.coarse.size
+    score[np.arange(N)[:, None], tables.neighbours[peak, :k_core]] = 0
+    p = k / np.maximum(score.sum(axis=1), 1e-30)
+    pick = tables.priority[None, :] < score * p[:, None]
+    return [set(np.flatnonzero(row)) for row in pick]
+
+
+def test_restricted_selection_matches_its_dense_definition(rig32, rig64):
+    """select_leds(restrict=True) scores only each row's candidates; the picks are those of the definition."""
+    p = random_texels(60, seed=23, max_tilt_deg=60.0)
+    _, spec = render(rig64, p)
+    spec = spec.astype(np.float32)
+    spec[-1] = 0  # a texel without a lobe
+    spec[-1, 5] = 1.0
+    tables = LedTables.build(rig32, 48)
+    k, tau = 512, 1e-3  # k larger than most candidate sets: most rows keep every pick, so the sets compare whole
+    (fine,) = select_leds(spec, tables, 16, (k,), tau, restrict=True)
+    want = _dense_restricted_picks(spec, tables, 16, k, tau)
+    compared = 0
+    for i in range(spec.shape[0]):
+        got = set(fine.index[i, 16:][fine.valid[i, 16:]])
+        if len(want[i]) <= k:
+            assert got == want[i], i
+            compared += 1
+        else:
+            assert got <= want[i] and len(got) == k
+    assert compared > 30
+    window = tables.window_mask(np.argmax(spec, axis=1))
+    tail_picks = sum(len([c for c in w if not window[i, c]]) for i, w in enumerate(want))
+    assert tail_picks > 0  # broad lobes: coarse LEDs outside the window are among the picks
+
+
 def test_neighbour_table_is_sorted_by_distance(rig32):
     tables = LedTables.build(rig32, 9)
     pos = np.asarray(rig32.led_positions_mm, float)
