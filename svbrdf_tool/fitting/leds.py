@@ -200,9 +200,8 @@ def _restricted_scores(yb, pk, tables: LedTables, coarse_pos, k_core: int, tau: 
     cn = coarse_pos[nb]
     cs[np.nonzero(cn >= 0)[0], cn[cn >= 0]] = 0
     core = (rows[:, None] * L + nb).ravel()
-    if wkey.size:
-        at = np.minimum(np.searchsorted(wkey, core), wkey.size - 1)
-        ws[at[wkey[at] == core]] = 0
+    at = np.minimum(np.searchsorted(wkey, core), wkey.size - 1)  # every window holds its own peak: never empty
+    ws[at[wkey[at] == core]] = 0
     return wr, wl, ws, cs
 
 
@@ -234,8 +233,9 @@ def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[i
     p = [np.empty(N, np.float32) for _ in k_spread]
     picks_r, picks_c, picks_s = [], [], []
     if restrict:
-        coarse_pos = np.full(L, -1, np.int64)
+        coarse_pos = np.full(L, -1, np.int64)  # position of each LED in tables.coarse, -1 if not coarse
         coarse_pos[tables.coarse] = np.arange(tables.coarse.size)
+        coarse_prio = prio[tables.coarse][None, :]
     # rows in blocks whose (rows, L) temporaries stay in the CPU cache (measured 2-3x faster than whole chunks)
     step = max(1, SELECT_BLOCK_VALUES // max(L, 1))
     for s0 in range(0, N, step):
@@ -244,15 +244,14 @@ def select_leds(y: np.ndarray, tables: LedTables, k_core: int, k_spread: tuple[i
         rows = np.arange(n)
         pk = np.argmax(yb, axis=1)
         peak[s0:s0 + n] = pk
-        if restrict:  # on the candidates only (same scores and picks as the dense form below)
+        if restrict:  # scores on each row's candidates only (tests/fitting/test_leds.py: the dense definition's picks)
             wr, wl, ws, cs = _restricted_scores(yb, pk, tables, coarse_pos, k_core, tau)
             total = np.bincount(wr, weights=ws, minlength=n) + cs.sum(axis=1, dtype=np.float64)
             total = np.maximum(total, 1e-30)
             for pi, k in zip(p, k_spread):
                 pi[s0:s0 + n] = (int(k) / total).astype(np.float32)
             pw = np.flatnonzero(np.less(prio[wl], ws * p[-1][s0:s0 + n][wr]))
-            cr, cj = np.divmod(np.flatnonzero(np.less(prio[tables.coarse][None, :], cs * p[-1][s0:s0 + n, None])),
-                               cs.shape[1])
+            cr, cj = np.divmod(np.flatnonzero(np.less(coarse_prio, cs * p[-1][s0:s0 + n, None])), cs.shape[1])
             r = np.concatenate([wr[pw], cr])
             c = np.concatenate([wl[pw], tables.coarse[cj]])
             sc = np.concatenate([ws[pw], cs[cr, cj]])
