@@ -53,6 +53,35 @@ def sigint_blocked():
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
+def end_with_parent(action=None) -> None:
+    """In a pool worker: end this process as soon as its parent process has ended.
+
+    A worker's parent ends it on every path it sees (normal exit, error, Ctrl-C), but
+    a parent can end without seeing one: killed, or interrupted between starting a
+    worker and recording it (a Ctrl-C lands between any two bytecodes).  Such a worker
+    would live on, blocked at a barrier or on its task queue, holding the terminal's
+    pipes open.  A daemon thread here waits on the parent's sentinel (end of file on
+    the pipe the worker was started through, closed when the parent exits or lets go
+    of the worker's ``Process`` object, which a live pool holds) and then
+    calls ``action``, by default ``os._exit(1)`` (pool workers write nothing that
+    needs cleaning up).  A no-op in a process that is not a multiprocessing child.
+    """
+    import multiprocessing
+    from multiprocessing.connection import wait
+
+    parent = multiprocessing.parent_process()
+    if parent is None or getattr(parent, "sentinel", None) is None:
+        return
+
+    def watch():
+        wait([parent.sentinel])
+        if action is None:
+            os._exit(1)
+        action()
+
+    threading.Thread(target=watch, name="svbrdf-end-with-parent", daemon=True).start()
+
+
 _BLAS_LOCK = threading.Lock()
 _BLAS_STATE = {"users": 0, "saved": [], "controls": None}
 _OPENBLAS_SYMBOLS = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),

@@ -46,7 +46,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .._pools import blas_single_threaded, sigint_blocked, single_threaded_children
+from .._pools import blas_single_threaded, end_with_parent, sigint_blocked, single_threaded_children
 from ..errors import InputError, SvbrdfError
 from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
 from ..physics.lumitexel import Rig
@@ -502,6 +502,7 @@ def _worker_init(ctx: FitContext, started=None) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it ends the pool (shutdown_pool)
+    end_with_parent()  # a parent that ends without ending this worker (killed, interrupted mid-spawn) still ends it
     _WORKER_CTX = ctx
     if started is not None:  # hold every worker until all have started (see _spawn_pool)
         started.wait(timeout=120)
@@ -564,9 +565,13 @@ def _spawn_pool(workers: int, static: FitContext):
     context = mp.get_context("spawn")
     started = context.Barrier(workers)
     ex = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=(static, started))
-    with single_threaded_children(), sigint_blocked():
-        for _ in range(workers):
-            ex.submit(_worker_ready)
+    try:
+        with single_threaded_children(), sigint_blocked():
+            for _ in range(workers):
+                ex.submit(_worker_ready)
+    except BaseException:  # a Ctrl-C between two starts: the workers started so far would wait at the barrier
+        _end_pool(ex)
+        raise
     return ex
 
 

@@ -37,7 +37,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .._pools import blas_single_threaded, single_threaded_children
+from .._pools import blas_single_threaded, end_with_parent, single_threaded_children
 from ..device import Device
 from ..errors import MismatchError
 from ..fitting.patterned import pattern_basis
@@ -264,6 +264,7 @@ def _init_worker(rig, weights):
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent (cancels, cleans up)
+    end_with_parent()
     _WORKER["rig"] = rig
     _WORKER["weights"] = weights
 

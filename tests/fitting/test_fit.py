@@ -416,3 +416,36 @@ def test_a_failed_call_does_not_hang_another_thread_sharing_the_pool():
         assert seen["B"] == 2000 or "pool" in seen["B"]
     finally:
         shutdown_pool()
+
+
+def test_ctrl_c_while_the_pool_starts_leaves_no_worker(monkeypatch):
+    """A KeyboardInterrupt between two worker starts ends the worker already started (it would wait at the barrier).
+
+    Found by CI: a Ctrl-C 1.5 s into a 2-worker reconstruct left one worker blocked in the barrier for its
+    120 s timeout, holding the terminal's pipes open after the parent had exited.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    from svbrdf_tool.device import load_device
+    from svbrdf_tool.fitting import fit as fit_mod
+    from svbrdf_tool.fitting.fit import FitContext
+    from svbrdf_tool.physics import Rig
+
+    rig = Rig.from_device(load_device("builtin:lightstage-mini"))
+    seen, procs = [], []
+    submit = ProcessPoolExecutor.submit
+
+    def interrupted_second_submit(self, *args, **kwargs):
+        seen.append(self)
+        if len(seen) == 2:
+            procs.extend(self._processes.values())
+            raise KeyboardInterrupt
+        return submit(self, *args, **kwargs)
+
+    monkeypatch.setattr(ProcessPoolExecutor, "submit", interrupted_second_submit)
+    with pytest.raises(KeyboardInterrupt):
+        fit_mod._spawn_pool(2, FitContext.build(rig, FitConfig(), np.zeros((0, 3))))
+    assert len(procs) == 1  # the first submit started one worker, which then waited for the second
+    for proc in procs:
+        proc.join(timeout=10)
+        assert not proc.is_alive()
