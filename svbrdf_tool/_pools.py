@@ -70,7 +70,7 @@ def end_with_parent(action=None) -> None:
     from multiprocessing.connection import wait
 
     parent = multiprocessing.parent_process()
-    if parent is None or getattr(parent, "sentinel", None) is None:
+    if parent is None:
         return
 
     def watch():
@@ -80,6 +80,15 @@ def end_with_parent(action=None) -> None:
         action()
 
     threading.Thread(target=watch, name="svbrdf-end-with-parent", daemon=True).start()
+
+
+def worker_signals(on_parent_end=None) -> None:
+    """The start of every pool worker: Ctrl-C is left to the parent (SIGINT ignored), which
+    ends the workers itself; and the worker ends with its parent (:func:`end_with_parent`)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    end_with_parent(on_parent_end)
 
 
 _BLAS_LOCK = threading.Lock()

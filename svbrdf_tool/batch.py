@@ -24,7 +24,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from ._pools import end_with_parent, sigint_blocked
+from ._pools import sigint_blocked, worker_signals
 from .errors import InputError, SvbrdfError
 
 SUMMARY_FILE = "batch-summary.json"
@@ -92,10 +92,9 @@ def _worker_init() -> None:
     """Batch worker processes leave Ctrl-C to the parent, which stops them with SIGTERM."""
     global _IN_WORKER
     _IN_WORKER = True
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     # a parent killed outright stops this worker as a stopping batch does: SIGTERM, temp folder removed
-    end_with_parent(lambda: os.kill(os.getpid(), signal.SIGTERM))
+    worker_signals(lambda: os.kill(os.getpid(), signal.SIGTERM))
 
 
 def _stop_workers(pool: ProcessPoolExecutor) -> None:

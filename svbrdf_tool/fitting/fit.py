@@ -46,7 +46,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .._pools import blas_single_threaded, end_with_parent, sigint_blocked, single_threaded_children
+from .._pools import blas_single_threaded, sigint_blocked, single_threaded_children, worker_signals
 from ..errors import InputError, SvbrdfError
 from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
 from ..physics.lumitexel import Rig
@@ -499,10 +499,7 @@ _POOL_LOCK = threading.Lock()
 
 def _worker_init(ctx: FitContext, started=None) -> None:
     global _WORKER_CTX
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it ends the pool (shutdown_pool)
-    end_with_parent()  # a parent that ends without ending this worker (killed, interrupted mid-spawn) still ends it
+    worker_signals()  # Ctrl-C is the parent's: it ends the pool (shutdown_pool)
     _WORKER_CTX = ctx
     if started is not None:  # hold every worker until all have started (see _spawn_pool)
         started.wait(timeout=120)

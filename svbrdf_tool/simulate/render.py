@@ -37,7 +37,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .._pools import blas_single_threaded, end_with_parent, single_threaded_children
+from .._pools import blas_single_threaded, single_threaded_children, worker_signals
 from ..device import Device
 from ..errors import MismatchError
 from ..fitting.patterned import pattern_basis
@@ -261,10 +261,7 @@ _WORKER: dict = {}
 
 
 def _init_worker(rig, weights):
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is handled by the parent (cancels, cleans up)
-    end_with_parent()
+    worker_signals()  # Ctrl-C is handled by the parent (cancels, cleans up)
     _WORKER["rig"] = rig
     _WORKER["weights"] = weights
 

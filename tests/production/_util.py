@@ -101,11 +101,15 @@ def noise_image(shape, seed: int = 1) -> np.ndarray:
     return np.random.default_rng(seed).uniform(0.1, 0.3, shape).astype(np.float32)
 
 
-def interrupt_while_writing(args, watch: Path, delay_s: float = 2.0, timeout: float = 90) -> tuple[int, str]:
-    """Run ``svbrdf-tool ARGS`` in a subprocess; Ctrl-C it ``delay_s`` after a temp output folder appears in ``watch``.
+def interrupt_while_writing(args, watch: Path, delay_s: float = 2.0, timeout: float = 90, temp_folders: int = 1,
+                            kill: bool = False) -> tuple[int, str]:
+    """Run ``svbrdf-tool ARGS`` in a subprocess; Ctrl-C it ``delay_s`` after ``temp_folders`` temp output folders
+    have appeared in ``watch``.
 
     The process runs in its own session and SIGINT goes to its whole process group,
-    as a terminal's Ctrl-C does (worker processes included).  Returns (exit code, stderr).
+    as a terminal's Ctrl-C does (worker processes included).  With ``kill``, SIGKILL goes
+    to the parent process alone instead (it can stop no worker).  Returns (exit code, stderr)
+    once every process holding the pipes has ended.
     """
     import signal
     import subprocess
@@ -115,18 +119,26 @@ def interrupt_while_writing(args, watch: Path, delay_s: float = 2.0, timeout: fl
     code = "import sys; from svbrdf_tool.cli import main; main(sys.argv[1:])"
     proc = subprocess.Popen([sys.executable, "-c", code, *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
+    ended = False
     try:
         t0 = time.monotonic()
-        while not (Path(watch).is_dir() and any(".tmp-" in p.name for p in Path(watch).iterdir())):
+        while not (Path(watch).is_dir() and sum(".tmp-" in p.name for p in Path(watch).iterdir()) >= temp_folders):
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() - t0 < timeout, "the run never started writing"
             time.sleep(0.05)
         time.sleep(delay_s)  # model loaded, pixels being read or texels fitted
         assert proc.poll() is None, "finished before the interrupt: make the case longer"
-        os.killpg(proc.pid, signal.SIGINT)
+        if kill:
+            os.kill(proc.pid, signal.SIGKILL)
+        else:
+            os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=timeout)
+        ended = True
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+        if not ended:  # a failed check or a timeout: whatever is left of the group
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
             proc.wait()
     return proc.returncode, err

@@ -208,33 +208,13 @@ def test_ctrl_c_with_jobs_2_then_resume(capfd, scans, prod_model, tmp_path):
 def test_batch_killed_outright_leaves_no_worker_and_no_temp_folder(scans, prod_model, tmp_path):
     """SIGKILL of the batch process alone (no Ctrl-C, no SIGTERM: it cannot stop its workers): each worker notices
     its parent is gone, removes its temp folder and ends, instead of reconstructing on as an orphan."""
-    import os
     import signal
-    import subprocess
-    import sys
-    import time
 
     out_root = tmp_path / "out"
-    code = "import sys; from svbrdf_tool.cli import main; main(sys.argv[1:])"
-    args = ["batch", scans[0], scans[1], "-o", out_root, "--model", prod_model, "--resolution", 128, "--jobs", 2, "-q"]
-    proc = subprocess.Popen([sys.executable, "-c", code, *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        t0 = time.monotonic()
-        while not (out_root.is_dir() and len([p for p in out_root.iterdir() if ".tmp-" in p.name]) == 2):
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() - t0 < 90, "the workers never started writing"
-            time.sleep(0.05)
-        time.sleep(1.0)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.communicate(timeout=60)  # returns once every process holding its pipes (the workers) has ended
-    finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    code, _ = interrupt_while_writing(["batch", scans[0], scans[1], "-o", out_root, "--model", prod_model,
+                                       "--resolution", 128, "--jobs", 2, "-q"], watch=out_root, delay_s=1.0,
+                                      timeout=60, temp_folders=2, kill=True)
+    assert code == -signal.SIGKILL
     assert leftovers(out_root) == []
     assert not any((out_root / s.name).exists() for s in scans[:2])
 
