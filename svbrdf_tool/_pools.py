@@ -32,25 +32,40 @@ def single_threaded_children():
 
 @contextlib.contextmanager
 def sigint_blocked():
-    """SIGINT blocked in this thread while the block starts child processes; delivered when it ends.
+    """A Ctrl-C held off while the block starts child processes, and raised when it ends.
 
-    Children inherit the signal mask through fork and exec, so a Ctrl-C that arrives
-    while a spawned worker still imports (before its initializer ignores SIGINT)
-    cannot make it print a traceback; this process gets the Ctrl-C afterwards.
+    Two layers.  SIGINT is blocked in this thread: children inherit the signal mask
+    through fork and exec, so a Ctrl-C that arrives while a spawned worker still imports
+    (before its initializer ignores SIGINT) cannot make it print a traceback.  And in the
+    main thread Python's SIGINT handler is replaced by one that only records the signal:
+    the kernel delivers a process-directed SIGINT to any thread that does not block it,
+    whose C handler would otherwise raise KeyboardInterrupt here between two bytecodes of
+    a start -- a worker started but not yet recorded by its pool, which then neither the
+    pool nor this process could end (it would be left reading its start-up data, or
+    waiting at a barrier, holding the terminal's pipes).  A recorded SIGINT is raised
+    again, through the handler in place before, when the block ends.
     """
     import signal
 
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
     from multiprocessing import resource_tracker
 
-    resource_tracker.ensure_running()  # starting it later would unblock SIGINT again (it does so after its own start)
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    deferred = []
+    handler = None
+    if threading.current_thread() is threading.main_thread():
+        handler = signal.signal(signal.SIGINT, lambda signum, frame: deferred.append(signum))
+    mask = hasattr(signal, "pthread_sigmask")
+    if mask:
+        resource_tracker.ensure_running()  # starting it later would unblock SIGINT again (it does so after its own start)
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        if mask:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        if handler is not None:
+            signal.signal(signal.SIGINT, handler)
+            if deferred:
+                signal.raise_signal(signal.SIGINT)
 
 
 def end_with_parent(action=None) -> None:

@@ -74,3 +74,25 @@ def test_a_worker_ends_with_its_parent(tmp_path, action):
     assert out == "child ready\n"
     assert time.monotonic() - t0 < 60
     assert flag.exists() == (action == "file")
+
+
+def test_a_ctrl_c_inside_sigint_blocked_is_raised_when_it_ends():
+    """A process-directed SIGINT that another thread takes (its handler would raise KeyboardInterrupt in the main
+    thread at once) is held until the block ends, then raised there; the handler before is back afterwards."""
+    import os
+    import signal
+    import threading
+    import time
+
+    before = signal.getsignal(signal.SIGINT)
+    reached_end = False
+    with pytest.raises(KeyboardInterrupt):
+        with _pools.sigint_blocked():
+            th = threading.Thread(target=os.kill, args=(os.getpid(), signal.SIGINT))
+            th.start()
+            th.join()
+            for _ in range(100):  # bytecodes and sleeps in which an undeferred Ctrl-C would be raised
+                time.sleep(0.001)
+            reached_end = True
+    assert reached_end
+    assert signal.getsignal(signal.SIGINT) is before

@@ -566,7 +566,7 @@ def _spawn_pool(workers: int, static: FitContext):
         with single_threaded_children(), sigint_blocked():
             for _ in range(workers):
                 ex.submit(_worker_ready)
-    except BaseException:  # a Ctrl-C between two starts: the workers started so far would wait at the barrier
+    except BaseException:  # a failed start, or the Ctrl-C sigint_blocked held: end the workers started so far
         _end_pool(ex)
         raise
     return ex

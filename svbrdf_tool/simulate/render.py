@@ -37,7 +37,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .._pools import blas_single_threaded, single_threaded_children, worker_signals
+from .._pools import blas_single_threaded, sigint_blocked, single_threaded_children, worker_signals
 from ..device import Device
 from ..errors import MismatchError
 from ..fitting.patterned import pattern_basis
@@ -312,10 +312,11 @@ def shade_points(
             try:
                 pending = {}
                 queue = iter(starts)
-                for s in queue:
-                    pending[ex.submit(_shade_chunk, pts.take(slice(s, s + chunk)))] = s
-                    if len(pending) >= 2 * workers:
-                        break
+                with sigint_blocked():  # the workers start in these submits (svbrdf_tool._pools)
+                    for s in queue:
+                        pending[ex.submit(_shade_chunk, pts.take(slice(s, s + chunk)))] = s
+                        if len(pending) >= 2 * workers:
+                            break
                 while pending:
                     done, _ = wait(pending, return_when=FIRST_COMPLETED)
                     for f in done:

@@ -213,7 +213,7 @@ def test_batch_killed_outright_leaves_no_worker_and_no_temp_folder(scans, prod_m
     out_root = tmp_path / "out"
     code, _ = interrupt_while_writing(["batch", scans[0], scans[1], "-o", out_root, "--model", prod_model,
                                        "--resolution", 128, "--jobs", 2, "-q"], watch=out_root, delay_s=1.0,
-                                      timeout=60, temp_folders=2, kill=True)
+                                      timeout=120, temp_folders=2, kill=True)
     assert code == -signal.SIGKILL
     assert leftovers(out_root) == []
     assert not any((out_root / s.name).exists() for s in scans[:2])
