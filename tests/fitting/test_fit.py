@@ -425,6 +425,7 @@ def test_ctrl_c_while_the_pool_starts_leaves_no_worker(monkeypatch):
     120 s timeout, holding the terminal's pipes open after the parent had exited.
     """
     from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing.connection import wait as wait_any
 
     from svbrdf_tool.device import load_device
     from svbrdf_tool.fitting import fit as fit_mod
@@ -446,6 +447,7 @@ def test_ctrl_c_while_the_pool_starts_leaves_no_worker(monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         fit_mod._spawn_pool(2, FitContext.build(rig, FitConfig(), np.zeros((0, 3))))
     assert len(procs) == 1  # the first submit started one worker, which then waited for the second
+    # ended: its sentinel is readable (is_alive() could still say True here: the executor's manager thread may have
+    # reaped the process and not yet stored its exit code, so waitpid from this thread finds no child)
     for proc in procs:
-        proc.join(timeout=10)
-        assert not proc.is_alive()
+        assert wait_any([proc.sentinel], timeout=10), "the started worker still runs"
