@@ -1,6 +1,6 @@
-"""Fitting benchmark (issue 3, item 3): the batched fitter against the per-texel reference.
+"""Fitting benchmark (docs/fitting.md, Speed): the batched fitter against the per-texel reference.
 
-The same texels -- random DESIGN.md parameters on lightstage-12288, lumitexels
+The same texels -- random parameters (docs/design.md section 3 ranges) on lightstage-12288, lumitexels
 rendered by the shared physics with 2 % multiplicative noise -- are fitted by
 
 - ``fit_lumitexels`` (the batched fitter) with the default configuration and the

@@ -15,7 +15,7 @@ the same weights on the same rows, in chunks, in one run:
 - the single graph asked for M of the L specular LEDs (``specular_leds``).
 
 Prints rows/s, the FLOP ratio all-experts / top-1 and the measured speed-up, the two
-checks of issue 6 (single >= 0.9 x host-side; speed-up >= 80 % of the FLOP ratio),
+checks of docs/inference.md (single >= 0.9 x host-side; speed-up >= 80 % of the FLOP ratio),
 and the share of time in the latent transform's last layer (ONNX Runtime profiler).
 """
 

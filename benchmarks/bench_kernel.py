@@ -1,6 +1,6 @@
 """Benchmark: unit-albedo lumitexels on all LEDs times pattern weights, old paths against pattern_basis.
 
-On the same random points (DESIGN.md section 3 parameters, normals within 40 deg)
+On the same random points (docs/design.md section 3 parameters, normals within 40 deg)
 on lightstage-12288, with 12 patterns x RGB LED intensities as weights (L, 36),
 one thread, it times
 

@@ -1,4 +1,4 @@
-"""End-to-end quality per procedural material (issue 3 item 8); writes docs/quality.md.
+"""End-to-end quality per procedural material; writes docs/quality.md.
 
 For each material: simulate a noisy 16-bit scan on lightstage-12288 (camera at
 ``--camera-scale`` of 1024 px, texture ``--resolution``) with the shipped model's

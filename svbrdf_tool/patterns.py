@@ -1,4 +1,4 @@
-"""Lighting patterns files (DESIGN.md sections 3-4).
+"""Lighting patterns files (docs/design.md sections 3-4).
 
 A patterns file is a ``.npy`` of float32 (#, L) with values in [0, 1] on the
 8-bit grid (multiples of 1/255), one row per physical capture.  Its identity is

@@ -1,7 +1,7 @@
 """Reconstruction: scan folder -> measurements -> gated inference -> GGX fit -> SVBRDF.
 
 The library entry point is :func:`reconstruct`; :func:`reconstruct_to_folder`
-also writes the output folder of DESIGN.md section 4 (maps, previews, viz,
+also writes the output folder of docs/design.md section 4 (maps, previews, viz,
 materials, report.json) atomically.  The CLI command ``svbrdf-tool
 reconstruct`` calls the latter.
 
@@ -355,7 +355,7 @@ def reconstruct(
     Parameters
     ----------
     scan_dir : path
-        A scan folder (``scan.json``, frames; DESIGN.md section 4).
+        A scan folder (``scan.json``, frames; docs/design.md section 4).
     model : path or None
         A model package folder (``model.onnx`` + ``card.json``); default
         :func:`default_model_dir`.  Its device fingerprint and patterns hash must

@@ -1,4 +1,4 @@
-"""Relighting and photo validation (issue 4 item 4; the paper's validation figure).
+"""Relighting and photo validation (the paper's validation figure; docs/simulator.md).
 
 :func:`relight` renders an SVBRDF maps folder (a reconstruction, or a simulator's
 ground truth) through a device into the camera view under one lighting pattern,

@@ -1,4 +1,4 @@
-"""The per-texel anisotropic GGX SVBRDF and its maps folder (DESIGN.md section 4).
+"""The per-texel anisotropic GGX SVBRDF and its maps folder (docs/design.md section 4).
 
 Layout of a maps folder (reconstruction output, or simulator ground truth)::
 
@@ -13,7 +13,7 @@ Layout of a maps folder (reconstruction output, or simulator ground truth)::
     previews/*.png                 8-bit sRGB pictures of each map
 
 EXR files are float32, zip-compressed (lossless), channels named R, G, B.
-Texture row 0 lies at +y, column 0 at -x (DESIGN.md section 2).
+Texture row 0 lies at +y, column 0 at -x (docs/design.md section 2).
 """
 
 from __future__ import annotations

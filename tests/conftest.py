@@ -2,9 +2,9 @@
 
 - ``xp``: an array backend, parametrised over numpy and torch (the torch case is
   skipped where torch is not installed), so each physics test runs against both
-  libraries the physics serves (STYLE.md item 3, as Mitsuba's per-variant fixtures).
+  libraries the physics serves (docs/design.md section 5, as Mitsuba's per-variant fixtures).
 - ``--regen-goldens``: rewrite the reference files in ``tests/references/``
-  instead of comparing against them (STYLE.md item 10).  Stored as
+  instead of comparing against them (goldens change only on purpose).  Stored as
   ``config.regen_goldens`` (bool); the ``regen_goldens`` fixture returns it and
   ``golden_dir`` is the folder the references live in.
 - The ``slow`` and ``gpu`` markers are declared in pyproject.toml.

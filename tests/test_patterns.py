@@ -1,4 +1,4 @@
-"""Lighting patterns files (svbrdf_tool.patterns, DESIGN.md sections 3-4).
+"""Lighting patterns files (svbrdf_tool.patterns, docs/design.md sections 3-4).
 
 float32 (#, L) in [0, 1] on the 8-bit grid; anything else is refused with the file
 named; the sha256 identifies the content whatever the .npy header looks like.

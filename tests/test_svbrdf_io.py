@@ -1,4 +1,4 @@
-"""SVBRDF maps folders (svbrdf_tool.svbrdf, DESIGN.md section 4) and the image I/O under them.
+"""SVBRDF maps folders (svbrdf_tool.svbrdf, docs/design.md section 4) and the image I/O under them.
 
 float32 EXR is lossless, so a save/load round trip must be bit-exact; channels are named
 R, G, B (checked in the files with OpenImageIO, not through our reader); mask, expert and

@@ -25,8 +25,9 @@ restricts the specular output to those LEDs (columns of the last layer gathered
 in the graph), so a caller that needs M << L LEDs pays M/L of the last layer.
 
 The loop accumulates into sequences and scatters once after the loop; carrying an
-[N, D] tensor through the loop would copy it every iteration (FIELD-NOTES).  The
-If guard skips empty experts (cheap small batches).
+[N, D] tensor through the loop was measured much slower (ONNX Runtime copies a
+loop-carried tensor every iteration).  The If guard skips empty experts (cheap
+small batches).
 """
 
 from __future__ import annotations

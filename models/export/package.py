@@ -1,6 +1,6 @@
 """Write a model package (``models/NAME/``) from a training run or an ``export_weights()`` dict.
 
-A package is three files (DESIGN.md section 4):
+A package is three files (docs/design.md section 4):
 
 - ``model.onnx``: the one graph of :mod:`svbrdf_tool.export.graph`, weights embedded
   (about 30 MB for the default config), with the card's key facts in ``metadata_props``;
@@ -32,7 +32,7 @@ from .graph import OPSET, WeightsError, build_model, check_model, check_weights
 
 SELF_CHECK_RTOL = 1e-4
 """Export refuses a graph whose ONNX Runtime lumitexels differ from the float64 reference by
-more than this, relative to each row's maximum (the parity target of issue 6)."""
+more than this, relative to each row's maximum (the parity target of docs/inference.md)."""
 
 
 def _np_reference(w, m):

@@ -1,7 +1,7 @@
 """Probe inputs for export checks, parity tests and benchmarks: simulated measurements of random materials.
 
-Texels on the flat sample (DESIGN.md section 2) with random anisotropic GGX
-parameters (the training ranges of FIELD-NOTES / Kang et al. 2019: alphas log-uniform
+Texels on the flat sample (docs/design.md section 2) with random anisotropic GGX
+parameters (the training ranges of Kang et al. 2019, docs/training.md: alphas log-uniform
 in [0.006, 0.503], rho_d in [0, 1], rho_s in [0, 10], normals within ``max_tilt_deg``
 of +z), rendered with the shared physics and measured with the model's patterns:
 the inputs a real scan gives, so the gating routes them as it would in use.

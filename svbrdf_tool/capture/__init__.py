@@ -1,4 +1,4 @@
-"""Capture ingestion: scan folder -> HDR merge -> radiometry -> texel-grid measurements (DESIGN.md section 5).
+"""Capture ingestion: scan folder -> HDR merge -> radiometry -> texel-grid measurements (docs/design.md section 5).
 
 - :func:`load_scan` reads and checks ``scan.json``, its device, patterns and frame headers;
 - :func:`ingest` merges each exposure bracket, converts to device units and

@@ -46,7 +46,7 @@ class Measurements:
     rgb : (T, K, 3) float32
         T = R*R texels in row-major order (as ``positions_mm``), K patterns in
         patterns-file row order: ``rgb[t, k]`` is the RGB measurement ``B_k`` of
-        texel ``t`` in device units (DESIGN.md section 3).  Rows of texels the
+        texel ``t`` in device units (docs/design.md section 3).  Rows of texels the
         camera does not see are 0; texels whose pixels are saturated in every
         frame of some bracket hold that bracket's clipped lower bound.  Use
         ``mask`` to select valid texels.
@@ -94,7 +94,7 @@ class Measurements:
 
     @property
     def gray(self) -> np.ndarray:
-        """(T, K) float32: the mean of R, G, B, the network's input (DESIGN.md section 3)."""
+        """(T, K) float32: the mean of R, G, B, the network's input (docs/design.md section 3)."""
         return self.rgb.mean(axis=-1, dtype=np.float32)
 
     def masked(self) -> tuple[np.ndarray, np.ndarray]:

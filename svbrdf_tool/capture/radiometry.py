@@ -1,8 +1,8 @@
-"""Camera values to device units (DESIGN.md section 4, ``radiometry`` of the device).
+"""Camera values to device units (docs/design.md section 4, ``radiometry`` of the device).
 
 The HDR merge gives camera values per second of exposure ``x`` (full scale of a
 frame = 1).  The device's calibration turns them into the device units of the
-forward model (LED intensity x 1/m^2 x 1/sr, DESIGN.md section 3)::
+forward model (LED intensity x 1/m^2 x 1/sr, docs/design.md section 3)::
 
     device_rgb = scale * color_matrix @ (x / flat_field)
 

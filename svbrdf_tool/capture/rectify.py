@@ -1,4 +1,4 @@
-"""Rectification of camera images onto the texel grid (DESIGN.md section 2).
+"""Rectification of camera images onto the texel grid (docs/design.md section 2).
 
 Texel ``(i, j)`` of an ``R x R`` grid has its centre on the sample plane z = 0
 (``Device.texel_positions_mm``, row-major: row 0 at +y, column 0 at -x).  Each

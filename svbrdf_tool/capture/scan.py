@@ -1,4 +1,4 @@
-"""Scan folders: the ``scan.json`` manifest, its device and patterns, and path safety (DESIGN.md section 4).
+"""Scan folders: the ``scan.json`` manifest, its device and patterns, and path safety (docs/design.md section 4).
 
 A scan folder holds ``scan.json`` and the files it names::
 

@@ -1,4 +1,4 @@
-"""OpenCV pinhole camera with Brown-Conrady distortion (DESIGN.md section 2).
+"""OpenCV pinhole camera with Brown-Conrady distortion (docs/design.md section 2).
 
 ``x_cam = R x_world + t`` (mm); the pixel is ``K [x/z, y/z, 1]`` after distortion
 ``(k1, k2, p1, p2, k3)``.  Pixel centres sit at integer coordinates, ``(0, 0)``

@@ -1,4 +1,4 @@
-"""The lightstage device: LEDs, camera, sample region and radiometry (DESIGN.md section 4).
+"""The lightstage device: LEDs, camera, sample region and radiometry (docs/design.md section 4).
 
 A :class:`Device` is loaded from ``device.json`` (+ an optional ``.npz`` of LED
 arrays), or built from a preset (``builtin:NAME`` or just ``NAME``, see

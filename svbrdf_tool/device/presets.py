@@ -1,4 +1,4 @@
-"""Built-in devices (DESIGN.md section 4).
+"""Built-in devices (docs/design.md section 4).
 
 ``lightstage-12288``: the paper's box, exactly.  70 x 70 x 40 cm; a top panel
 at z = 400 mm of 64 x 64 LEDs at x, y in {-315, -305, ..., 315} mm; four side
@@ -18,7 +18,7 @@ LED order (both): panel 0 = top, 1 = wall +x, 2 = wall -x, 3 = wall +y,
 most negative coordinate along the wall.  ``led_panel_rc`` holds (panel, row,
 column).
 
-Focal length (a choice, DESIGN.md says "fills the image width with a margin of
+Focal length (a choice, docs/design.md section 4 says "fills the image width with a margin of
 about 5 %"): the sample's widest projected extent, its edge nearest the camera,
 spans 95 % of the image width, so the whole sample is seen.
 """

@@ -1,4 +1,4 @@
-"""GGX fitting of decoded lumitexels (DESIGN.md sections 3 and 5): batched, vectorised over texels.
+"""GGX fitting of decoded lumitexels (docs/design.md sections 3 and 5): batched, vectorised over texels.
 
 Entry point: :func:`fit_lumitexels` (see :mod:`.fit` for the method and the
 output conventions).  Parts: :mod:`.diffuse` (normal and gray rho_d),

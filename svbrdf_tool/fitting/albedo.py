@@ -1,7 +1,7 @@
 """RGB albedos with the geometry fixed: per channel, two unknowns, closed form.
 
 With the fitted normal, tangent and roughnesses, the measurement of pattern k in
-channel c is linear in that channel's albedos (DESIGN.md section 3)::
+channel c is linear in that channel's albedos (docs/design.md section 3)::
 
     B_kc = rho_d,c a_kc + rho_s,c b_kc,
     a_kc = sum_l P_kl (I_lc / I_l) D_l,   b_kc = sum_l P_kl (I_lc / I_l) S_l

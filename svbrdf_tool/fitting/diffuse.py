@@ -4,7 +4,7 @@ The diffuse lumitexel of the shared physics is, per LED group ``G`` of ``n_G`` L
 
     y_G = rho_d / n_G  sum_{l in G} g_l (n . wi_l)+ / pi
 
-(``wi_l, g_l`` from :func:`svbrdf_tool.physics.light_geometry`, DESIGN.md section 3;
+(``wi_l, g_l`` from :func:`svbrdf_tool.physics.light_geometry`, docs/design.md section 3;
 zero where the camera is below the surface).  For a group whose LEDs are all
 above the surface this is *linear* in the 3-vector ``v = rho_d n``::
 
@@ -27,7 +27,7 @@ covariance of ``n`` (the specular fit's prior) is the least-squares one,
 
 ``A_G, u_G, c_G`` per texel come from the shared physics' per-LED geometry
 (:func:`group_basis`, a few hundred us per texel) or, for many texels on a
-plane z = const (the flat sample of DESIGN.md section 2), from
+plane z = const (the flat sample of docs/design.md section 2), from
 :class:`GroupBasisTable`: ``A_G`` evaluated on a 10 mm grid over the texels'
 extent and interpolated bicubically (relative error ~1e-5, see
 ``tests/fitting/test_diffuse.py``), a few tens of us per texel.

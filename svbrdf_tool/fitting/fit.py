@@ -1,6 +1,6 @@
 """The GGX fit of decoded lumitexels: ``fit_lumitexels`` and its multi-core driver.
 
-Per texel (DESIGN.md sections 3 and 5; Ma et al. 2021, runtime section):
+Per texel (docs/design.md sections 3 and 5; Ma et al. 2021, runtime section):
 
 1. normal and gray ``rho_d`` from the diffuse lumitexel (:mod:`.diffuse`: linear
    least squares on the fully lit LED groups, repeated as the horizon settles);
@@ -131,7 +131,7 @@ class FitConfig:
 
 @dataclass
 class FitResult:
-    """Fitted parameters per texel (N texels); world frame, DESIGN.md section 3 units.
+    """Fitted parameters per texel (N texels); world frame, docs/design.md section 3 units.
 
     Attributes
     ----------
@@ -730,7 +730,7 @@ def fit_lumitexels(
     config: FitConfig | None = None,
     led_intensity_rgb=None,
 ) -> FitResult:
-    """Fit anisotropic GGX (DESIGN.md section 3) to decoded lumitexels, per texel.
+    """Fit anisotropic GGX (docs/design.md section 3) to decoded lumitexels, per texel.
 
     Parameters
     ----------

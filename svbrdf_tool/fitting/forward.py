@@ -1,6 +1,6 @@
 """The specular forward model on K gathered LEDs per texel, and its derivatives.
 
-The fit evaluates DESIGN.md section 3 on a few hundred LEDs per texel (the ones
+The fit evaluates docs/design.md section 3 on a few hundred LEDs per texel (the ones
 that carry the specular lobe), not on all of them.  These functions gather the
 geometry of those LEDs and call the shared physics
 (:func:`svbrdf_tool.physics.ggx_specular_cos`, :func:`~svbrdf_tool.physics.half_vector`)
@@ -162,7 +162,7 @@ def dlog_specular(wi_loc, wo_loc, ax, ay, out=None):
     Rows: rotations of the frame about its own t, b and n axes (radians; a
     rotation by ``delta`` about local axis ``e_k`` moves local vectors by
     ``v x e_k delta``, and the half vector with them, so Fresnel's ``wi.h`` is
-    unchanged), then ``log ax`` and ``log ay``.  Written from DESIGN.md section 3::
+    unchanged), then ``log ax`` and ``log ay``.  Written from docs/design.md section 3::
 
         log S  = log D(h) + log F + log G1(wi) + log G1(wo) - log(4 wo_z)
         log D  = -log(pi ax ay) - 2 log e,    e = hx^2/ax^2 + hy^2/ay^2 + hz^2

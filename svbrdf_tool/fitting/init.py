@@ -2,7 +2,7 @@
 
 With the light geometry ``g``, Fresnel ``F`` and masking ``G`` divided out, the
 specular lumitexel is ``z = y / (g F G) = kappa D(h)``, ``kappa = rho_s / (4 n.wo)``.
-GGX's D (DESIGN.md section 3) is ``1 / (pi ax ay (h^T Q h)^2)`` with
+GGX's D (docs/design.md section 3) is ``1 / (pi ax ay (h^T Q h)^2)`` with
 ``Q = B diag(1/ax^2, 1/ay^2, 1) B^T`` (``B`` the true frame, columns t, b, n) for
 any unit half vector ``h`` in any frame, so
 

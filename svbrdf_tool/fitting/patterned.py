@@ -6,7 +6,7 @@ channel intensities) :func:`pattern_basis` returns::
     A[p, j] = sum_l W[l, j] Ddiff_l(p),   B[p, j] = sum_l W[l, j] Sspec_l(p)
 
 with ``Ddiff, Sspec`` the unit-albedo diffuse and specular lumitexels of
-DESIGN.md section 3 -- the values of :func:`svbrdf_tool.physics.lumitexel_basis`
+docs/design.md section 3 -- the values of :func:`svbrdf_tool.physics.lumitexel_basis`
 (and of :func:`svbrdf_tool.fitting.forward.full_basis`) -- without ever holding
 the (N, L) lumitexels.  It implements these formulas of section 3 (nothing
 else, no LED culling, no tables; ``tests/fitting/test_patterned.py`` proves it

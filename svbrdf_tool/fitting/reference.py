@@ -1,10 +1,10 @@
 """The per-texel reference fit (Kang et al. 2018/2019): scipy L-BFGS-B on the whole lumitexel.
 
 For comparison with :func:`svbrdf_tool.fitting.fit_lumitexels` only (benchmarks
-and tests); it is ~1,000x slower.  As described for Kang et al.'s fitting
-(FIELD-NOTES.md): all seven parameters at once -- normal (polar angles theta,
+and tests); it is ~1,000x slower.  As Kang et al. 2019 fit (their public code; see
+docs/fitting.md, Speed): all seven parameters at once -- normal (polar angles theta,
 phi), tangent angle psi, ax, ay, rho_d, rho_s -- on *all* the LEDs, L-BFGS-B
-with ``maxiter = 100``, the bounds of DESIGN.md section 3, the normal started at
+with ``maxiter = 100``, the bounds of docs/design.md section 3, the normal started at
 the half vector of the view and the brightest LED, both alphas at
 ``sqrt(0.006 * 0.503)``, up to 5 restarts.
 

@@ -4,7 +4,7 @@ Used by the fitting tests and ``benchmarks/bench_fitting.py``; also useful to
 check :func:`~svbrdf_tool.fitting.fit_lumitexels` on another device.  Render with
 a float64 rig (``Rig.from_device(device, dtype=np.float64)``).
 
-Parameter distribution (DESIGN.md section 3 ranges, as the training data of Kang et
+Parameter distribution (docs/design.md section 3 ranges, as the training data of Kang et
 al.): alphas log-uniform in [0.006, 0.503], a pair redrawn while both exceed 0.35;
 rho_d uniform in [0, 1]; rho_s uniform in [0, 10]; normals uniform over the cap
 within ``max_tilt_deg`` of +z; tangents uniform in the tangent plane; positions

@@ -1,6 +1,6 @@
 """Image I/O through OpenImageIO.
 
-Pitfalls handled here (see FIELD-NOTES): EXR sorts channels by name, so channels
+Pitfalls of the OpenImageIO wheel handled here: EXR sorts channels by name, so channels
 are looked up by name; ``ImageInput.open`` returns ``None`` on failure; PNGs of
 data must be tagged Raw so no sRGB chunk is written.  Every failure raises
 :class:`~svbrdf_tool.errors.InputError` naming the file.

@@ -1,4 +1,4 @@
-"""Output writers: glTF 2.0 and USD materials of an SVBRDF (DESIGN.md section 4).
+"""Output writers: glTF 2.0 and USD materials of an SVBRDF (docs/design.md section 4).
 
 - :func:`write_gltf` -- ``.gltf`` (+ ``.bin`` + PNG textures) or ``.glb``;
 - :func:`write_usd` -- ``.usda`` (+ PNG textures + an equivalent ``.mtlx``) or ``.usdz``;

@@ -1,7 +1,7 @@
 """The sample quad shared by the glTF and USD writers.
 
 The sample is the rectangle ``[-W/2, W/2] x [-H/2, H/2]`` of the plane z = 0 in the
-device frame (millimetres, +z up, texture row 0 at +y, column 0 at -x; DESIGN.md
+device frame (millimetres, +z up, texture row 0 at +y, column 0 at -x; docs/design.md
 section 2).  glTF and USD files are written in metres with +Y up, by the rotation
 
     (X, Y, Z)_gltf = (x, z, -y)_device / 1000        (-90 degrees about x, det +1)

@@ -25,7 +25,7 @@ that extension's lobe in the mesh's tangent plane, so with it the highlight igno
 normal map.  ``anisotropy="never"`` drops it for any material (isotropic roughness
 ``(ax ay)^(1/4)``), for normal-map-dominated, weakly anisotropic samples.
 See :mod:`.textures` for the parameter mapping and docs/materials.md for what the
-glTF model preserves of DESIGN.md's GGX.
+glTF model preserves of the GGX of docs/design.md section 3.
 """
 
 from __future__ import annotations
@@ -179,7 +179,7 @@ def _extras(svbrdf, tex: MaterialTextures) -> dict:
     return {"svbrdf_tool": {
         "version": __version__,
         "sample_size_mm": [float(v) for v in np.asarray(svbrdf.sample_size_mm).ravel()[:2]],
-        "model": "anisotropic GGX (DESIGN.md section 3): rho_d/pi + rho_s D F G / (4 n.wi n.wo), F0 = 0.04",
+        "model": "anisotropic GGX (docs/design.md section 3): rho_d/pi + rho_s D F G / (4 n.wi n.wo), F0 = 0.04",
         "mapping": "roughness = sqrt(a_min); anisotropy strength = sqrt((a_max - a_min)/(1 - a_min)); "
                    "direction = axis of a_max; specularColor = rho_s (glTF F0 = 0.04 * specularColor)",
         **tex.stats,
@@ -192,7 +192,7 @@ def write_gltf(svbrdf, path: str | os.PathLike, *, name: str | None = None, sour
 
     Parameters
     ----------
-    svbrdf : SVBRDF  the maps (DESIGN.md section 4); validated (:func:`.textures.checked_maps`).
+    svbrdf : SVBRDF  the maps (docs/design.md section 4); validated (:func:`.textures.checked_maps`).
     path : output file; its folder is created if missing; existing files are replaced.
     name : material / node name (default: the file's stem).
     source : the maps folder, named in error messages.

@@ -1,6 +1,6 @@
 """The texture set shared by the glTF and USD writers, and its exact inverse.
 
-An :class:`~svbrdf_tool.svbrdf.SVBRDF` (DESIGN.md section 4) is encoded into the
+An :class:`~svbrdf_tool.svbrdf.SVBRDF` (docs/design.md section 4) is encoded into the
 glTF 2.0 metallic-roughness model with ``KHR_materials_anisotropy`` and
 ``KHR_materials_specular`` (see ``docs/materials.md`` for what is and is not
 preserved).  Per texel, with ``a_min = min(ax, ay)`` and ``a_max = max(ax, ay)``:
@@ -13,7 +13,7 @@ so that glTF's ``alpha_t = mix(r^2, 1, s^2) = a_max`` along ``d`` and
 ``alpha_b = r^2 = a_min`` across it (KHR_materials_anisotropy).
 
 Frames.  The quad's tangent frame is the flat sample's ``(t0, b0, n0) = (+x, +y,
-+z)`` of the device frame (DESIGN.md section 2), so the maps' world-frame vectors
++z)`` of the device frame (docs/design.md section 2), so the maps' world-frame vectors
 *are* tangent-space vectors: ``x`` along +u (texture columns), ``y`` towards
 texture row 0 (glTF's +Y-up normal-map convention), ``z`` along the normal.
 

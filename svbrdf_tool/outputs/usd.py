@@ -190,7 +190,7 @@ def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, sourc
 
     Parameters
     ----------
-    svbrdf : SVBRDF  the maps (DESIGN.md section 4); validated (:func:`.textures.checked_maps`).
+    svbrdf : SVBRDF  the maps (docs/design.md section 4); validated (:func:`.textures.checked_maps`).
     path : output file; its folder is created if missing; existing files are replaced.
     name : material name (default: the file's stem), recorded in the layer's documentation.
     source : the maps folder, named in error messages.

@@ -1,4 +1,4 @@
-"""The forward model shared by simulation, training, fitting and relighting (DESIGN.md section 3)."""
+"""The forward model shared by simulation, training, fitting and relighting (docs/design.md section 3)."""
 
 from .ggx import (
     ALPHA_MAX,

@@ -2,7 +2,7 @@
 
 All vectors are unit vectors in the local shading frame ``(t, b, n)``, with
 ``n = +z``; the last axis holds ``(x, y, z)``.  Functions take numpy arrays or
-torch tensors (DESIGN.md section 3, formulas exactly)::
+torch tensors (docs/design.md section 3, formulas exactly)::
 
     D(h)  = 1 / (pi ax ay (hx^2/ax^2 + hy^2/ay^2 + hz^2)^2)
     G1(v) = 2 vz / (vz + sqrt(ax^2 vx^2 + ay^2 vy^2 + vz^2))     (0 where vz <= 0)
@@ -86,7 +86,7 @@ def ggx_specular_cos(wi, wo, ax, ay):
 
 
 def ggx_brdf(wi, wo, rho_d, rho_s, ax, ay):
-    """The full BRDF f(wi, wo), 1/sr (DESIGN.md section 3).
+    """The full BRDF f(wi, wo), 1/sr (docs/design.md section 3).
 
     ``wi`` (to the light) and ``wo`` (to the camera): (..., 3) unit vectors in the
     local frame; ``rho_d``, ``rho_s``, ``ax``, ``ay``: (...,) (broadcast).

@@ -1,4 +1,4 @@
-"""Lumitexels and measurements of surface points under the device's LEDs (DESIGN.md section 3).
+"""Lumitexels and measurements of surface points under the device's LEDs (docs/design.md section 3).
 
 For a surface point ``p`` (position ``x_p`` in mm, shading frame ``t, b, n``)
 and an LED ``l`` at ``x_l`` with normal ``n_l`` (into the box)::

@@ -2,8 +2,8 @@
 
 Each material is a function of the position on the sample (mm) and a seed, so it
 can be generated at any texture resolution (default 1024) and gives the same
-surface at every resolution (texel centres of DESIGN.md section 2).  All six
-parameter groups vary spatially, within the ranges of DESIGN.md section 3:
+surface at every resolution (texel centres of docs/design.md section 2).  All six
+parameter groups vary spatially, within the ranges of docs/design.md section 3:
 ``rho_d`` in [0, 1], ``rho_s`` in [0, 10], ``ax, ay`` in [0.006, 0.503]; normals
 come from a height field (mm) by central differences of the height function,
 tangents from the material's fibre / brushing direction orthogonalised against
@@ -428,7 +428,7 @@ def procedural_material(name: str, resolution: int = 1024, seed: int = 0, sample
 
     Returns
     -------
-    SVBRDF with every parameter inside the ranges of DESIGN.md section 3, all texels valid.
+    SVBRDF with every parameter inside the ranges of docs/design.md section 3, all texels valid.
     """
     key = resolve_material_name(name)
     resolution = int(resolution)

@@ -4,7 +4,7 @@ Per camera pixel (:func:`render_camera`): the ray from the camera centre through
 the pixel centre (:meth:`Camera.unproject_rays`, lens distortion included) is
 intersected with the sample plane z = 0; pixels whose hit lies outside the
 sample region (or on a masked texel) stay black.  The maps are looked up
-bilinearly at the hit (texel centres of DESIGN.md section 2:
+bilinearly at the hit (texel centres of docs/design.md section 2:
 ``x = -W/2 + (j + 0.5) W/R``, ``y = H/2 - (i + 0.5) H/R``), and the unit
 diffuse and specular lumitexels at the hit, seen from the camera centre (the
 values of the shared :func:`svbrdf_tool.physics.lumitexel_basis`), are summed

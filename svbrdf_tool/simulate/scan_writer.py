@@ -1,4 +1,4 @@
-"""Simulated scans: render a material through a device and write a scan folder (DESIGN.md section 4).
+"""Simulated scans: render a material through a device and write a scan folder (docs/design.md section 4).
 
 Pipeline of :func:`simulate`:
 
@@ -316,7 +316,7 @@ def simulate(
         Built-in procedural material (:func:`.materials.material_names`), generated
         at ``resolution`` with ``seed`` ...
     maps : path or SVBRDF, optional
-        ... or an SVBRDF maps folder (DESIGN.md section 4 layout).
+        ... or an SVBRDF maps folder (docs/design.md section 4 layout).
     device : str, path or Device
         Preset (``builtin:NAME``) or device.json.
     patterns : path, (K, L) array or None

@@ -1,4 +1,4 @@
-"""Bad scans (issue 2 item 6, issue 5 item 3): each is refused with one line naming the file and the problem.
+"""Bad scans (docs/scan-format.md section 6): each is refused with one line naming the file and the problem.
 
 Every case starts from the valid tiny scan of ``_synth.write_scan`` (lightstage-mini,
 256 x 256 camera, 16-bit TIFFs) and breaks one thing.

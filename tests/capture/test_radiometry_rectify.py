@@ -64,7 +64,7 @@ def test_sampler_is_exact_on_affine_images():
 
 
 def test_texel_order_and_positions():
-    """Row 0 at +y, column 0 at -x (DESIGN.md section 2), and the projection follows the camera."""
+    """Row 0 at +y, column 0 at -x (docs/design.md section 2), and the projection follows the camera."""
     d = load_device("builtin:lightstage-mini")
     R = 8
     s = texel_sampler(d, R)

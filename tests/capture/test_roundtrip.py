@@ -1,4 +1,4 @@
-"""Round trip (issue 2 item 5): render a noise-free scan, ingest it, compare with texel-centre measurements.
+"""Round trip: render a noise-free scan, ingest it, compare with texel-centre measurements.
 
 Two renderers, same comparison:
 
@@ -23,7 +23,7 @@ lightstage-mini here (0.6 px/mm at ``camera_scale`` 0.5), against 4.9 px/mm (x) 
 the highlights of the 40 mm-pitch LEDs spread over many pixels) at 48^2, and the
 smoothest built-in material (brushed metal) at a low texture resolution (16^2).
 
-Tolerances (issue 2): median relative error <= 1 % over the masked texels; the 95th
+Tolerances (docs/scan-format.md section 7): median relative error <= 1 % over the masked texels; the 95th
 percentile <= 5 % (bilinear interpolation of the measurement field, 16-bit
 quantisation, and at the sample's edge taps that fall on pixels outside the sample,
 which the simulator leaves black).
@@ -47,7 +47,7 @@ from svbrdf_tool.physics import Rig, lumitexel_basis
 RES = 48
 N_PATTERNS = 4
 EXPOSURES_S = (1.0, 0.25)  # scaled below so the longer frame peaks at 0.8 of full scale
-MEDIAN_RTOL = 0.01  # issue 2: within 1 % (median)
+MEDIAN_RTOL = 0.01  # within 1 % (median)
 P95_RTOL = 0.05  # bilinear interpolation of a smooth field + 16-bit quantisation
 CHUNK = 4096  # pixels per forward-model chunk: 4096 x 768 LEDs x 3 float32 ~ 38 MB
 CAMERA_SCALE = 0.5  # simulator tests: 128^2 camera (speed: ~4x fewer pixels to render)

@@ -1,4 +1,4 @@
-"""OpenCV pinhole camera with Brown-Conrady distortion (svbrdf_tool.device.camera, DESIGN.md section 2)."""
+"""OpenCV pinhole camera with Brown-Conrady distortion (svbrdf_tool.device.camera, docs/design.md section 2)."""
 
 from __future__ import annotations
 
@@ -92,7 +92,7 @@ def test_project_unproject_round_trip(which, cam, distorted):
 
 
 def test_agrees_with_opencv(cam):
-    """OpenCV itself is the reference of DESIGN.md's camera model (its projectPoints has no skew term)."""
+    """OpenCV itself is the reference of the camera of docs/design.md §2 (its projectPoints has no skew term)."""
     cv2 = pytest.importorskip("cv2")
     K = cam.K.copy()
     K[1, 1] *= 1.01

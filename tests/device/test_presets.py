@@ -1,4 +1,4 @@
-"""Built-in devices against DESIGN.md section 4, value by value.
+"""Built-in devices against docs/design.md section 4, value by value.
 
 ``lightstage-12288``: a 70 x 70 x 40 cm box; top panel at z = 400 mm of 64 x 64 LEDs at
 x, y in {-315, -305, ..., 315} mm, normals (0, 0, -1); four wall panels at x = +-350 mm
@@ -162,7 +162,7 @@ def test_whole_sample_visible_with_five_percent_margin(big):
 
 
 def test_texel_grid_convention(big):
-    """DESIGN.md section 2: texel (i, j) centre at x = -W/2 + (j + 0.5) W/R, y = H/2 - (i + 0.5) H/R."""
+    """docs/design.md section 2: texel (i, j) centre at x = -W/2 + (j + 0.5) W/R, y = H/2 - (i + 0.5) H/R."""
     r = 4
     t = big.texel_positions_mm(r).reshape(r, r, 3)
     np.testing.assert_array_equal(t[0, 0], [-75.0, 75.0, 0.0])  # row 0 at +y, column 0 at -x

@@ -1,9 +1,9 @@
-"""Accuracy of fit_lumitexels on lumitexels rendered from known parameters (issue 3, item 2).
+"""Accuracy of fit_lumitexels on lumitexels rendered from known parameters (docs/fitting.md, Accuracy).
 
-Ground truth: :mod:`.synth` on lightstage-12288 (DESIGN.md ranges, normals within
+Ground truth: :mod:`.synth` on lightstage-12288 (docs/design.md section 3 ranges, normals within
 40 degrees of +z, positions over the sample).  Noise: 2 % multiplicative Gaussian
 on every LED of the specular lumitexel and every group of the diffuse one.
-Targets (issue 3): normal median <= 0.1 degree, alpha relative error median
+Targets (docs/fitting.md): normal median <= 0.1 degree, alpha relative error median
 <= 2 %, tangent median <= 1 degree where ax/ay >= 1.5 (or ay/ax).  Measured here
 (N = 300, seed 51): normal 0.016 deg, alphas 0.19 %, tangent 0.027 deg, rho_s 0.29 %.
 """
@@ -69,7 +69,7 @@ def test_accuracy_with_2_percent_noise(noisy_fit, truth, record_property):
     assert med["normal"] <= TARGET_NORMAL_MEDIAN_DEG
     assert med["alpha"] <= TARGET_ALPHA_MEDIAN
     assert med["tangent"] <= TARGET_TANGENT_MEDIAN_DEG
-    # reported, with a loose bound (rho_s is not one of the issue's targets)
+    # reported, with a loose bound (rho_s is not one of the accuracy targets)
     assert med["rho_s"] <= 0.02
     assert np.percentile(e["normal"], 90) <= 1.0
 

@@ -16,7 +16,7 @@ from contract_reference import (random_measurements, random_weights, reference_f
 from svbrdf_tool.export.graph import (WeightsError, build_model, check_model, check_weights,  # noqa: E402
                                       weights_from_model)
 
-RTOL_LUMITEXEL = 1e-4  # issue 6's parity target; float32 graph vs float64 reference, 5-9 layers
+RTOL_LUMITEXEL = 1e-4  # the parity target of docs/inference.md; float32 graph vs float64 reference, 5-9 layers
 ATOL_GATE = 1e-5  # Pr(a) in [0, 1]: a product of <= 3 float32 sigmoids
 
 

@@ -25,7 +25,7 @@ from svbrdf_tool.inference import load_model  # noqa: E402
 from svbrdf_tool.training.config import arch_kwargs, load_config  # noqa: E402
 from svbrdf_tool.training.models import Arch, CaptureNet, export_weights  # noqa: E402
 
-RTOL_LUMITEXEL = 1e-4  # issue 6: ONNX Runtime vs torch, relative to each lumitexel's maximum
+RTOL_LUMITEXEL = 1e-4  # parity target: ONNX Runtime vs torch, relative to each lumitexel's maximum
 ATOL_GATE = 1e-5  # Pr(a) in [0, 1]
 
 

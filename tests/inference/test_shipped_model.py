@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 MODELS = Path(os.environ.get("SVBRDF_TEST_MODELS_DIR", ROOT / "models"))  # another folder of packages to test
 RUNS = Path(os.environ.get("SVBRDF_TEST_RUNS_DIR", ROOT / "runs"))
 PACKAGES = {"default": ("gated-moe", 12, 16), "ldae-12": ("ldae", 12, 1)}
-RTOL_LUMITEXEL = 1e-4  # issue 6's parity target
+RTOL_LUMITEXEL = 1e-4  # the parity target of docs/inference.md
 ATOL_GATE = 1e-5
 
 

@@ -1,6 +1,6 @@
 """Synthetic SVBRDFs for the output writers' tests (and the viewer screenshots).
 
-Built in code, in the device frame of DESIGN.md section 2 (row 0 at +y, column 0 at -x).
+Built in code, in the device frame of docs/design.md section 2 (row 0 at +y, column 0 at -x).
 """
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ def usd_validation_errors(path) -> tuple[list[str], list[str]]:
 
     Returns ``(errors, excluded)``: ``errors`` as "Name: message" strings; ``excluded`` the shader
     ids of the ``MissingShaderIdInRegistry`` findings for MaterialX ``ND_*`` shaders, which the
-    usd-core wheel (no MaterialX plugin) cannot resolve although the ids are valid (FIELD-NOTES).
+    usd-core wheel (no MaterialX plugin) cannot resolve although the ids are valid (docs/materials.md, Validation).
     """
     from pxr import Usd, UsdShade, UsdValidation
 

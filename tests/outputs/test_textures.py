@@ -30,7 +30,7 @@ ANISOTROPIC = 1.01  # a_max / a_min above which the direction is meaningful (and
 
 
 def random_svbrdf(res: int = 48, seed: int = 0) -> SVBRDF:
-    """Per-texel random parameters over DESIGN.md's ranges: normals within 60 degrees of +z,
+    """Per-texel random parameters over the docs/design.md §3 ranges: normals within 60 degrees of +z,
     random tangents, log-uniform alphas in [0.006, 0.503], rho_d in [0, 1], rho_s in [0, 10]."""
     rng = np.random.default_rng(seed)
     shape = (res, res)

@@ -1,4 +1,4 @@
-"""Anisotropic GGX of DESIGN.md section 3 (svbrdf_tool.physics.ggx): pbrt-style properties.
+"""Anisotropic GGX of docs/design.md section 3 (svbrdf_tool.physics.ggx): pbrt-style properties.
 
 Each property runs under numpy and torch (the ``xp`` fixture).  Integrals over the
 sphere use quadratures matched to the lobe, so they are accurate to ~1e-6 even at
@@ -36,7 +36,7 @@ from svbrdf_tool.physics import (
     smith_g1,
 )
 
-# Alpha pairs: the range ends (DESIGN.md section 3), strongly anisotropic pairs both ways, a mid pair.
+# Alpha pairs: the range ends (docs/design.md section 3), strongly anisotropic pairs both ways, a mid pair.
 ALPHA_PAIRS = [
     (ALPHA_MIN, ALPHA_MIN),
     (ALPHA_MIN, ALPHA_MAX),

@@ -1,4 +1,4 @@
-"""Lumitexels and measurements (svbrdf_tool.physics.lumitexel, DESIGN.md section 3).
+"""Lumitexels and measurements (svbrdf_tool.physics.lumitexel, docs/design.md section 3).
 
     m(l; p) = I_l Psi_l(n_l . -wi) f(wi, wo) (n.wi)+ (n_l . -wi)+ / r^2,   r in metres
 

@@ -1,4 +1,4 @@
-"""``svbrdf-tool batch`` and ``svbrdf_tool.batch.batch`` (issue 5 item 1).
+"""``svbrdf-tool batch`` and ``svbrdf_tool.batch.batch`` (docs/production.md).
 
 Many copies of the good scan, one broken; one output folder each; resumable
 (finished scans skipped, interrupted or incomplete ones redone); a failing scan

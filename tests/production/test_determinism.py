@@ -1,4 +1,4 @@
-"""Determinism (issue 5 item 4): the same inputs and model give byte-identical outputs.
+"""Determinism (docs/production.md): the same inputs and model give byte-identical outputs.
 
 Tolerance: none; files are compared by sha256.  What makes it hold:
 

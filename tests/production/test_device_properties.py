@@ -1,4 +1,4 @@
-"""Property-based tests (hypothesis) of the device parser (issue 5 item 3).
+"""Property-based tests (hypothesis) of the device parser (bad input, docs/production.md).
 
 The scan manifest parser's properties live in tests/capture/test_properties.py;
 this file adds the device file: any mutation of a valid device.json (a value

@@ -1,4 +1,4 @@
-"""Bad input and faults, end to end through ``svbrdf-tool reconstruct`` (issue 5 item 3).
+"""Bad input and faults, end to end through ``svbrdf-tool reconstruct`` (docs/production.md).
 
 Every case copies the good scan (and, where it breaks it, the model), breaks one
 thing, and runs the console entry point in this process with an earlier output

@@ -1,4 +1,4 @@
-"""Scale-out on Ray (issue 5 item 2): a local Ray instance started here (``ray.init(num_cpus=2)``), the tiny model.
+"""Scale-out on Ray (docs/production.md): a local Ray instance started here (``ray.init(num_cpus=2)``), the tiny model.
 
 Tolerance: none.  The Ray executor sends the same aligned chunks of texels
 (``reconstruct.CHUNK_QUANTUM``) to actors that each hold an ONNX Runtime session

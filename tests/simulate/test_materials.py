@@ -1,4 +1,4 @@
-"""Procedural materials: DESIGN ranges, determinism, resolution independence, real anisotropy."""
+"""Procedural materials: docs/design.md §3 ranges, determinism, resolution independence, real anisotropy."""
 
 from __future__ import annotations
 
