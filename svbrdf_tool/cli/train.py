@@ -18,8 +18,13 @@ import click
 @click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
               help="Wall-clock budget of the whole run (overrides the config's max_minutes).")
 @click.option("--seed", type=int, default=None, help="Override the config's seed.")
+@click.option("--threads", type=click.IntRange(min=1), default=None, help="Override the config's torch threads.")
+@click.option("--phase", "phases", type=click.Choice(["all", "ae"]), default="all", show_default=True,
+              help="ae: train only the latent autoencoder (reuse it later with --ae-from).")
+@click.option("--ae-from", type=click.Path(file_okay=False, exists=True), default=None,
+              help="Reuse the finished AE of this run directory (same device, data, AE phase and widths).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def command(config, out_dir, torch_device, resume, max_minutes, seed, quiet):
+def command(config, out_dir, torch_device, resume, max_minutes, seed, threads, phases, ae_from, quiet):
     """Train a network for a device and write a run directory (see docs/training.md)."""
     try:
         from ..training.config import load_config
@@ -30,13 +35,24 @@ def command(config, out_dir, torch_device, resume, max_minutes, seed, quiet):
     cfg = load_config(config)
     if seed is not None:
         cfg = cfg.with_overrides(seed=seed)
+    if threads is not None:
+        cfg = cfg.with_overrides(threads=threads)
+    if phases == "ae" and ae_from is not None:
+        raise click.UsageError("--phase ae trains an AE: it cannot take --ae-from")
     parts = ["svbrdf-tool", "train", "--config", config, "--out", out_dir, "--device", torch_device]
     parts += ["--resume"] if resume else []
     parts += ["--max-minutes", f"{max_minutes:g}"] if max_minutes is not None else []
     parts += ["--seed", str(seed)] if seed is not None else []
+    parts += ["--threads", str(threads)] if threads is not None else []
+    parts += ["--phase", phases] if phases != "all" else []
+    parts += ["--ae-from", ae_from] if ae_from is not None else []
     cmd = " ".join(shlex.quote(str(a)) for a in parts)
     card = train(cfg, out_dir, torch_device=torch_device, resume=resume, max_minutes=max_minutes, command=cmd,
-                 progress=not quiet)
+                 progress=not quiet, ae_from=ae_from, phases=phases)
+    if phases == "ae":
+        v = card["phases"]["ae"]["validation"]
+        click.echo(f"wrote {out_dir}: {card['phases']['ae']['steps']} AE steps, validation loss {v['val_loss']:.4g}")
+        return
     v = card["validation"]["main"]
     click.echo(f"wrote {out_dir}: {card['steps']['ae']} AE + {card['steps']['main']} main steps, "
                f"validation loss {v['val_loss']:.4g} (top-1), patterns sha256 {card['patterns_sha256'][:12]}")

@@ -12,5 +12,5 @@ gating_stats per-expert statistics on the validation set
 pca         PCA lighting patterns (the baseline)
 evaluation  the paper's comparison at small scale (docs/evaluation.md)
 
-Nothing outside this package imports torch (DESIGN.md section 5).
+Nothing outside this package imports torch (docs/design.md section 5).
 """

@@ -20,6 +20,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 PATTERN_SOURCES = ("learned", "pca")
 PATTERN_INITS = ("random", "pca")
 LOSS_MODES = ("exact", "topk")
+SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,14 @@ class PhaseConfig:
     """Adam beta1."""
     max_minutes: float = 60.0
     """Wall-clock budget of the phase, minutes (it ends with a final checkpoint)."""
+    warmup_steps: int = 0
+    """Linear learning-rate warm-up over this many steps."""
+    schedule: str = "constant"
+    """``constant`` or ``cosine``: cosine decay from ``lr`` to ``lr * final_lr`` over the phase's
+    progress, ``max(step / steps, elapsed / max_minutes)`` -- the decay ends with the wall-clock
+    budget when that comes before the step count."""
+    final_lr: float = 0.05
+    """End of the cosine decay, as a fraction of ``lr``."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +60,20 @@ class LossConfig:
     paper); ``topk``: only the ``top_k`` most probable decoders, weights renormalised."""
     top_k: int = 2
     """k for ``mode = topk``."""
+    sparse_leds: int = 0
+    """0: every output of the latent transform (dense).  m > 0: only the diffuse groups, the
+    batch's lobe LEDs and m LEDs drawn uniformly from the rest, re-weighted so that the
+    specular term is unbiased (losses.py).  Validation is always dense."""
+    lobe_leds: int = 8
+    """With ``sparse_leds``: each sample's this many brightest LEDs join the batch's lobe set."""
+    latent_weight: float = 0.0
+    """Weight of the latent-distillation term added to Eq. 3 (the AE encoder's latent of the
+    true lumitexel as the target; losses.py)."""
+    distill_steps: int = 0
+    """The first this many main steps train on the latent-distillation term alone (no latent
+    transform, ~10x cheaper a step); Eq. 3 from then on."""
+    balance: float = 0.0
+    """Weight of the load-balance term on the batch's mean Pr(a) (MoE only)."""
 
 
 @dataclass(frozen=True)
@@ -143,6 +166,15 @@ def _check(cfg: TrainConfig, path) -> None:
         p = getattr(cfg, ph)
         if p.steps < 0 or p.batch < 2 or not (p.lr > 0) or not (p.max_minutes > 0):
             raise InputError(f"'{ph}': steps >= 0, batch >= 2, lr > 0 and max_minutes > 0 are required", path)
+        if p.schedule not in SCHEDULES:
+            raise InputError(f"'{ph}.schedule' must be one of {', '.join(SCHEDULES)}, got {p.schedule!r}", path)
+        if p.warmup_steps < 0 or not 0 < p.final_lr <= 1:
+            raise InputError(f"'{ph}': warmup_steps >= 0 and 0 < final_lr <= 1 are required", path)
+    lc = cfg.loss
+    if lc.sparse_leds < 0 or lc.lobe_leds < 0 or lc.latent_weight < 0 or lc.balance < 0:
+        raise InputError("loss.sparse_leds, lobe_leds, latent_weight and balance must be >= 0", path)
+    if lc.distill_steps < 0:
+        raise InputError("loss.distill_steps must be >= 0", path)
     if not (cfg.max_minutes > 0) or not math.isfinite(cfg.max_minutes):
         raise InputError("max_minutes must be a positive number", path)
     if cfg.data.n_val < 2 or cfg.data.chunk < 1:

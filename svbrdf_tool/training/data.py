@@ -42,7 +42,9 @@ class DataConfig:
     normal_max_deg: float = 75.0
     """Normals further than this from +z are redrawn, degrees."""
     noise: float = 0.05
-    """sigma of the multiplicative Gaussian noise (mean 1) on measurements and on the position input."""
+    """sigma of the multiplicative Gaussian noise (mean 1) on the measurements."""
+    position_noise_mm: float = 0.5
+    """sigma of the additive Gaussian noise on the position input (mm; models with positions only)."""
     n_val: int = 1024
     """Size of the fixed validation set."""
     val_seed: int = 20240611
@@ -116,13 +118,29 @@ class Sampler:
         self.half_size_mm = torch.tensor([float(device.sample_size_mm[0]) / 2, float(device.sample_size_mm[1]) / 2])
         self.n_leds = self.rig.n_leds
         self.n_groups = self.rig.n_groups
+        # the group means by index_add: the dense (L, G) averaging product is 99.5 % zeros
+        self.group_index = torch.as_tensor(device.led_groups, dtype=torch.int64, device=torch_device)
+        counts = torch.bincount(self.group_index, minlength=self.n_groups).to(torch.float32)
+        self.group_scale = 1.0 / counts
         self._render_chunk = self._render_chunk_eager
+
+    def group_means(self, per_led):
+        """(N, L) per-LED values -> (N, G) means over the device's LED groups."""
+        out = torch.zeros(per_led.shape[0], self.n_groups, dtype=per_led.dtype, device=per_led.device)
+        return out.index_add_(1, self.group_index, per_led) * self.group_scale.to(per_led.dtype)
 
     def _render_chunk_eager(self, pos, normal, tangent, ax, ay, rho_d, rho_s):
         dif, spe = lumitexel_basis(self.rig, pos, normal, tangent, ax, ay)
         dif = rho_d[:, None] * dif
         spe = rho_s[:, None] * spe
-        return dif + spe, dif @ self.rig.group_matrix, spe
+        return dif + spe, dif, spe
+
+    def features(self, b: "Batch"):
+        """(N, 13) :func:`~svbrdf_tool.training.models.parameter_features` of a batch."""
+        from .models import parameter_features
+
+        return parameter_features(b.position_mm, b.normal, b.tangent, b.ax, b.ay, b.rho_d, b.rho_s,
+                                  self.half_size_mm.to(b.position_mm.device))
 
     def compile(self) -> None:
         """Render through ``torch.compile`` (fused elementwise kernels; ~5x faster here at 12,288 LEDs).
@@ -165,7 +183,7 @@ class Sampler:
             c = b.subset(slice(s, s + self.cfg.chunk))
             full, dif, spe = self._render_chunk(c.position_mm, c.normal, c.tangent, c.ax, c.ay, c.rho_d, c.rho_s)
             fulls.append(full)
-            diffs.append(dif)
+            diffs.append(self.group_means(dif))  # outside torch.compile: its index_add corrupted the heap here
             specs.append(spe)
         b.full, b.diffuse, b.specular = torch.cat(fulls), torch.cat(diffs), torch.cat(specs)
         return b
@@ -176,6 +194,12 @@ class Sampler:
     def noise(self, shape, gen: torch.Generator):
         """Multiplicative noise factors ``1 + sigma * N(0, 1)``."""
         return 1 + self.cfg.noise * torch.randn(*shape, generator=gen, device=self.torch_device)
+
+    def position_noise(self, n: int, gen: torch.Generator):
+        """(n, 3) additive position noise, mm (z stays 0: the sample plane)."""
+        e = self.cfg.position_noise_mm * torch.randn(n, 3, generator=gen, device=self.torch_device)
+        e[:, 2] = 0
+        return e
 
 
 class ValidationSet:
@@ -207,3 +231,7 @@ class ValidationSet:
     def noise(self, width: int):
         gen = torch.Generator(device=self.sampler.torch_device).manual_seed(self.sampler.cfg.val_seed + width)
         return self.sampler.noise((len(self), width), gen)
+
+    def position_noise(self):
+        gen = torch.Generator(device=self.sampler.torch_device).manual_seed(self.sampler.cfg.val_seed + 3)
+        return self.sampler.position_noise(len(self), gen)

@@ -1,4 +1,4 @@
-"""The paper's comparison at small scale (issue item 6): MoE vs LDAE vs LDAE(2x) vs PCA vs MoE/2.
+"""The paper's comparison at small scale (docs/evaluation.md): MoE vs LDAE vs LDAE(2x) vs PCA vs MoE/2.
 
 On ``lightstage-mini``, one latent autoencoder is pre-trained and shared; then for each
 pattern count # in ``pattern_counts`` these main networks train for the same number of

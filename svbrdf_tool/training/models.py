@@ -37,6 +37,8 @@ from ..patterns import LEVELS
 BN_EPS = 1e-5
 BN_MOMENTUM = 0.1
 PATTERN_INIT_CLAMP = 0.01
+ENCODER_INPUTS = ("lumitexel", "parameters")
+N_PARAMETER_FEATURES = 13
 
 
 # --------------------------------------------------------------------------- architecture
@@ -79,6 +81,10 @@ class Arch:
     """Positions are divided by this before entering the network."""
     learn_patterns: bool = True
     """False: the patterns are fixed (e.g. the PCA baseline)."""
+    encoder_input: str = "lumitexel"
+    """What the AE's (training-only) encoder reads: ``lumitexel`` (the full (N, L) lumitexel, the
+    paper's autoencoder) or ``parameters`` (the 13 :func:`parameter_features` of the surface point:
+    a far cheaper encoder whose latent is also the target of latent distillation)."""
 
     @property
     def n_bits(self) -> int:
@@ -103,6 +109,8 @@ class Arch:
         n = self.n_experts
         if n < 1 or (n & (n - 1)) != 0:
             raise ValueError(f"n_experts must be a power of two >= 1, got {n}")
+        if self.encoder_input not in ENCODER_INPUTS:
+            raise ValueError(f"encoder_input must be one of {', '.join(ENCODER_INPUTS)}, got {self.encoder_input!r}")
 
 
 # --------------------------------------------------------------------------- plain MLP
@@ -127,9 +135,14 @@ class MLP(nn.Module):
         self.leaky_slope = float(leaky_slope)
         self.dropout = float(dropout)
 
-    def forward(self, x):
+    def forward(self, x, out_index=None):
+        """``out_index`` (C,) int64, optional: compute only these outputs of the last layer
+        (``forward(x)[:, out_index]``, at C / out of the last layer's cost)."""
         last = len(self.linears) - 1
         for i, lin in enumerate(self.linears):
+            if i == last and out_index is not None:
+                x = nn.functional.linear(x, lin.weight[out_index], lin.bias[out_index])
+                continue
             x = lin(x)
             if i < last:
                 x = nn.functional.leaky_relu(self.norms[i](x), self.leaky_slope)
@@ -249,16 +262,38 @@ class LatentAutoencoder(nn.Module):
     def __init__(self, arch: Arch):
         super().__init__()
         self.arch = arch
-        self.input_norm = nn.BatchNorm1d(arch.n_leds, eps=BN_EPS, momentum=BN_MOMENTUM, affine=False)
-        self.encoder = MLP((arch.n_leds, *arch.encoder_hidden, arch.latent_dim), arch.leaky_slope, arch.ae_dropout)
+        self.from_parameters = arch.encoder_input == "parameters"
+        n_in = N_PARAMETER_FEATURES if self.from_parameters else arch.n_leds
+        self.input_norm = nn.BatchNorm1d(n_in, eps=BN_EPS, momentum=BN_MOMENTUM, affine=False)
+        self.encoder = MLP((n_in, *arch.encoder_hidden, arch.latent_dim), arch.leaky_slope, arch.ae_dropout)
         self.latent_transform = MLP((arch.latent_dim, *arch.latent_hidden, arch.n_groups + arch.n_leds),
                                     arch.leaky_slope, arch.ae_dropout)
 
-    def encode(self, full_lumitexel):
-        return self.encoder(self.input_norm(lumitexel_input(full_lumitexel)))
+    def encode(self, inputs):
+        """Latent (N, D) of the full lumitexels (N, L), or of :func:`parameter_features` (N, 13)
+        for ``encoder_input = "parameters"``."""
+        x = inputs if self.from_parameters else lumitexel_input(inputs)
+        return self.encoder(self.input_norm(x))
 
-    def forward(self, full_lumitexel):
-        return self.latent_transform(self.encode(full_lumitexel))
+    def forward(self, inputs, out_index=None):
+        return self.latent_transform(self.encode(inputs), out_index)
+
+
+def parameter_features(position_mm, normal, tangent, ax, ay, rho_d, rho_s, half_size_mm=100.0):
+    """(N, 13) inputs of the parameter encoder: what fixes a texel's lumitexel, without its symmetries.
+
+    ``[n (3), S (6: xx, yy, zz, xy, xz, yz), rho_d, rho_s / 10, x / (W/2), y / (H/2)]`` with
+    ``S = log(ax) t t^T + log(ay) b b^T`` (b = n x t): the GGX lobe depends on (t, ax, ay) only
+    through ``t t^T / ax^2 + b b^T / ay^2`` and ``ax^2 t t^T + ay^2 b b^T``, so S is the same for
+    the equivalent frames (t, ax, ay), (-t, ax, ay) and (b, ay, ax) and the encoder need not learn
+    those symmetries.  Positions in mm, ``half_size_mm`` a number or a (2,) tensor.
+    """
+    b = torch.linalg.cross(normal, tangent, dim=-1)
+    la, lb = torch.log(ax)[:, None, None], torch.log(ay)[:, None, None]
+    S = la * tangent[:, :, None] * tangent[:, None, :] + lb * b[:, :, None] * b[:, None, :]
+    sym = torch.stack([S[:, 0, 0], S[:, 1, 1], S[:, 2, 2], S[:, 0, 1], S[:, 0, 2], S[:, 1, 2]], dim=1)
+    xy = position_mm[:, :2] / torch.as_tensor(half_size_mm, dtype=position_mm.dtype, device=position_mm.device)
+    return torch.cat([normal, sym, rho_d[:, None], rho_s[:, None] / 10.0, xy], dim=1)
 
 
 # --------------------------------------------------------------------------- pattern layer
@@ -393,10 +428,10 @@ class CaptureNet(nn.Module):
         """Latents of every decoder: (n, N, D)."""
         return self.decoders(x)
 
-    def transform(self, z):
-        """Latent transform (..., D) -> y (..., G + L)."""
+    def transform(self, z, out_index=None):
+        """Latent transform (..., D) -> y (..., G + L), or only the outputs ``out_index`` (C,)."""
         shape = z.shape[:-1]
-        y = self.latent_transform(z.reshape(-1, z.shape[-1]))
+        y = self.latent_transform(z.reshape(-1, z.shape[-1]), out_index)
         return y.reshape(*shape, y.shape[-1])
 
     # -- inference (the contract's eval computation) -------------------------

@@ -2,7 +2,7 @@
 
 The principal components of synthetic full lumitexels (centred, from the training
 distribution) are signed; each of the first ``K / 2`` is split into two physical
-patterns ``P+ = max(v, 0) / max|v|`` and ``P- = max(-v, 0) / max|v|`` (DESIGN.md
+patterns ``P+ = max(v, 0) / max|v|`` and ``P- = max(-v, 0) / max|v|`` (docs/design.md
 section 3's split), quantised to 8 bits.  ``B+ - B-`` is then proportional to the
 projection on the component.  Returns float32 (K, L) in [0, 1].
 """

@@ -35,7 +35,7 @@ from ..progress import Progress
 from .checkpoint import load_checkpoint, save_checkpoint, save_trained_model, write_json_atomic
 from .config import TrainConfig, arch_kwargs
 from .data import Sampler, ValidationSet
-from .losses import ae_loss, eq3_terms, moe_loss
+from .losses import ae_loss, eq3_terms, moe_loss, output_columns
 from .models import Arch, CaptureNet, LatentAutoencoder, export_weights, parameter_count
 
 LOSS_FIELDS = ["phase", "step", "wall_s", "loss", "loss_d", "loss_s"]
@@ -47,7 +47,7 @@ VAL_CHUNK = 256
 
 
 def tune_process(threads: int) -> None:
-    """Thread count, denormal flushing and glibc malloc tuning (FIELD-NOTES: fewer page faults)."""
+    """Thread count, denormal flushing and glibc malloc tuning (docs/training.md: ~330 k fewer page faults per large AE step)."""
     torch.set_num_threads(max(1, int(threads)))
     torch.set_flush_denormal(True)
     if sys.platform.startswith("linux"):
@@ -66,6 +66,22 @@ def _adam(params, phase, torch_device):
         return torch.optim.Adam(params, lr=phase.lr, betas=(phase.beta1, 0.999), fused=True)
     except (RuntimeError, TypeError):  # fused not available for this device/build
         return torch.optim.Adam(params, lr=phase.lr, betas=(phase.beta1, 0.999))
+
+
+def scheduled_lr(phase, step: int, elapsed_s: float, budget_s: float) -> float:
+    """The learning rate of optimiser step ``step`` (0-based): warm-up, then constant or cosine.
+
+    The cosine's progress is ``max(step / steps, elapsed / budget)``, so a phase that ends on
+    its wall-clock budget still ends its decay.
+    """
+    lr = phase.lr
+    if phase.warmup_steps > 0 and step < phase.warmup_steps:
+        lr = lr * (step + 1) / phase.warmup_steps
+    if phase.schedule == "cosine":
+        frac = max(step / max(phase.steps, 1), elapsed_s / max(budget_s, 1e-9))
+        frac = min(max(frac, 0.0), 1.0)
+        lr = lr * (phase.final_lr + (1 - phase.final_lr) * 0.5 * (1 + math.cos(math.pi * frac)))
+    return lr
 
 
 def device_fingerprint_info(device) -> dict:
@@ -152,7 +168,7 @@ def validate_ae(ae: LatentAutoencoder, val: ValidationSet, cfg: TrainConfig) -> 
     ae.eval()
     tot = {"val_loss": 0.0, "val_d": 0.0, "val_s": 0.0}
     for _, b in val.chunks(VAL_CHUNK):
-        y = ae(b.full)
+        y = ae(val.sampler.features(b) if ae.from_parameters else b.full)
         ld, ls = eq3_terms(y, b.diffuse, torch.log1p(b.specular), ae.arch.n_groups)
         tot["val_d"] += float(ld.sum())
         tot["val_s"] += float(ls.sum())
@@ -171,12 +187,12 @@ def validate_main(model: CaptureNet, val: ValidationSet, cfg: TrainConfig, weigh
     was = model.training
     model.eval()
     noise_m = val.noise(model.arch.n_patterns)
-    noise_p = val.noise(3) if model.arch.use_position else None
+    noise_p = val.position_noise() if model.arch.use_position else None
     G = model.arch.n_groups
     tot = {"val_loss": 0.0, "val_d": 0.0, "val_s": 0.0, "val_weighted": 0.0}
     for s, b in val.chunks(VAL_CHUNK):
         m = model.patterns(b.full) * noise_m[s:s + len(b)]
-        pos = b.position_mm * noise_p[s:s + len(b)] if noise_p is not None else None
+        pos = b.position_mm + noise_p[s:s + len(b)] if noise_p is not None else None
         x = model.normalise(m, pos)
         pr = model.gate(x)
         z = model.decode(x)
@@ -215,13 +231,19 @@ def _set_rng_state(st: dict, gen: torch.Generator) -> None:
         torch.cuda.set_rng_state_all(st["cuda"])
 
 
+def _cfg_of(d: dict, where):
+    from .config import config_from_dict
+
+    return config_from_dict(d, where)
+
+
 class Trainer:
     """One training run in ``out_dir``.  Use :func:`train`."""
 
     def __init__(self, cfg: TrainConfig, out_dir, torch_device: str = "cpu", resume: bool = False,
                  max_minutes: float | None = None, command: str | None = None, progress: bool = True,
                  sampler: Sampler | None = None, val: ValidationSet | None = None, ae_state: dict | None = None,
-                 log=None):
+                 log=None, ae_from=None, phases: str = "all"):
         self.cfg = cfg
         self.out = Path(out_dir)
         self.torch_device = torch_device
@@ -234,14 +256,20 @@ class Trainer:
         self._sampler = sampler
         self._val = val
         self._ae_state = ae_state  # a pre-trained AE state dict to reuse (evaluation sweeps)
+        self.ae_from = None if ae_from is None else Path(ae_from)  # a run whose finished AE is reused
+        if phases not in ("all", "ae"):
+            raise ValueError(f"phases must be 'all' or 'ae', got {phases!r}")
+        self.phases = phases
         self.on_step = None  # optional callback(phase, step) after every optimiser step (tests, monitoring)
 
     # -- budget ----------------------------------------------------------------
 
     def phase_budget_s(self, phase: str) -> float:
         a, m = self.cfg.ae.max_minutes, self.cfg.main.max_minutes
-        if self._ae_state is not None:
+        if self._ae_state is not None or self.ae_from is not None:
             a = 0.0
+        if self.phases == "ae":
+            m = 0.0
         scale = min(1.0, self.total_minutes / max(a + m, 1e-9))
         return 60.0 * (a if phase == "ae" else m) * scale
 
@@ -282,6 +310,10 @@ class Trainer:
         self.prepare()
         t0 = time.perf_counter()
         ae, ae_info = self.train_ae()
+        if self.phases == "ae":
+            self.log(f"AE phase finished in {time.perf_counter() - t0:.0f} s: {self.out} "
+                     f"(train the main network with --ae-from {self.out})")
+            return {"phases": {"ae": ae_info}}
         model, main_info = self.train_main(ae)
         info = self.finish(model, ae_info, main_info)
         self.log(f"run finished in {time.perf_counter() - t0:.0f} s: {self.out}")
@@ -310,12 +342,18 @@ class Trainer:
                     "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S")}
             save_checkpoint(self._ckpt(phase), payload, meta)
 
+        pcfg = getattr(cfg, phase)
         with Progress(n_steps, f"train {phase}", unit="step", enabled=self.progress) as bar:
             bar.update(step)
             while step < n_steps:
-                if time.perf_counter() - t_start >= budget:
+                elapsed = time.perf_counter() - t_start
+                if elapsed >= budget:
                     stopped_by = "time"
                     break
+                lr = scheduled_lr(pcfg, step, elapsed, budget)
+                for group in opt.param_groups:
+                    group["lr"] = lr
+                self.current_step = step
                 loss, parts = step_fn()
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -357,6 +395,8 @@ class Trainer:
     def train_ae(self):
         cfg = self.cfg
         ae = LatentAutoencoder(self.arch).to(self.torch_device)
+        if self.ae_from is not None:
+            return self._reuse_ae(ae)
         if self._ae_state is not None:
             ae.load_state_dict(self._ae_state)
             ae.eval()
@@ -386,15 +426,71 @@ class Trainer:
         ae.train()
         B = cfg.ae.batch
 
+        sparse = self._sparse(gen)
+
         def step_fn():
             b = self.sampler.batch(B, gen)
-            full = b.full * self.sampler.noise(b.full.shape, gen)  # input augmentation (label stays clean)
-            return ae_loss(ae, full, b.diffuse, b.specular, cfg.loss)
+            if ae.from_parameters:
+                inputs = self.sampler.features(b)
+            else:
+                inputs = b.full * self.sampler.noise(b.full.shape, gen)  # input augmentation (label stays clean)
+            return ae_loss(ae, inputs, b.diffuse, b.specular, cfg.loss, sparse(b))
 
         info = self._loop("ae", ae, opt, gen, step_fn, lambda: validate_ae(ae, self.val, cfg), start_step,
                           start_wall, cfg.ae.steps, lambda: {})
         ae.eval()
         return ae, info
+
+    AE_KEYS = ("latent_dim", "encoder_hidden", "latent_hidden", "leaky_slope", "ae_dropout", "encoder_input")
+
+    def _reuse_ae(self, ae):
+        """Load the finished AE of the run ``ae_from`` (its device, data, AE phase and AE widths must match)."""
+        import json
+
+        src = self.ae_from
+        ckpt = src / "checkpoints" / "ae.pt"
+        if not ckpt.is_file() or not (src / "config.json").is_file():
+            raise InputError("--ae-from: no AE checkpoint here (checkpoints/ae.pt, config.json)", src)
+        try:
+            doc = json.loads((src / "config.json").read_text())
+            other = doc["config"]
+        except (OSError, ValueError, KeyError) as e:
+            raise InputError(f"--ae-from: cannot read config.json ({e})", src) from None
+        mine = self.cfg.to_json()
+        a_mine, a_other = self.arch.to_json(), Arch(**arch_kwargs(_cfg_of(other, src), self.device.n_leds,
+                                                                   self.device.n_groups)).to_json()
+        diff = [k for k in ("device", "ae", "data") if mine.get(k) != other.get(k)]
+        diff += [f"arch.{k}" for k in self.AE_KEYS if a_mine[k] != a_other[k]]
+        if diff:
+            raise InputError(f"--ae-from: that run's {', '.join(diff)} differ from this config's", src)
+        payload, meta = load_checkpoint(ckpt, self.torch_device)
+        if not meta.get("done"):
+            raise InputError("--ae-from: that run's AE phase has not finished", src)
+        ae.load_state_dict(payload["model"])
+        ae.eval()
+        self.log(f"ae: reusing the finished AE of {src} ({payload['step']} steps)")
+        return ae, {"steps": int(payload["step"]), "wall_s": float(meta.get("wall_s", 0.0)),
+                    "stopped_by": meta.get("stopped_by"), "validation": meta.get("validation"),
+                    "batch": self.cfg.ae.batch, "samples": int(payload["step"]) * self.cfg.ae.batch,
+                    "reused_from": str(src), "command": doc.get("command")}
+
+    def _sparse(self, gen):
+        """``batch -> output_columns(...)`` for sparse-output steps, or ``batch -> None`` (dense)."""
+        lc = self.cfg.loss
+        if lc.sparse_leds <= 0:
+            return lambda b: None
+        G = self.arch.n_groups
+        return lambda b: output_columns(b.specular, G, lc.lobe_leds, lc.sparse_leds, gen)
+
+    def _ae_inputs(self, ae, b):
+        """What the AE's encoder reads for batch ``b``: parameter features or the (clean) full lumitexel."""
+        return self.sampler.features(b) if ae.from_parameters else b.full
+
+    @torch.no_grad()
+    def _latent_scale(self, ae) -> torch.Tensor:
+        """Per-dimension spread (D,) of the AE's latents over the validation set (distillation metric)."""
+        z = torch.cat([ae.encode(self._ae_inputs(ae, b)) for _, b in self.val.chunks(VAL_CHUNK)])
+        return z.std(dim=0).clamp(min=1e-3 * float(z.std()) + 1e-12)
 
     def initial_patterns(self):
         if self.cfg.patterns == "pca" or self.cfg.pattern_init == "pca":
@@ -431,13 +527,24 @@ class Trainer:
         model.train()
         B = cfg.main.batch
         use_pos = self.arch.use_position
+        sparse = self._sparse(gen)
+        distil = cfg.loss.latent_weight > 0 or cfg.loss.distill_steps > 0
+        z_scale = self._latent_scale(ae) if distil else None
+        for p in ae.parameters():
+            p.requires_grad_(False)
 
         def step_fn():
             b = self.sampler.batch(B, gen)
             m = model.patterns(b.full) * self.sampler.noise((B, self.arch.n_patterns), gen)
-            pos = b.position_mm * self.sampler.noise((B, 3), gen) if use_pos else None
+            pos = b.position_mm + self.sampler.position_noise(B, gen) if use_pos else None
             x = model.normalise(m, pos)
-            return moe_loss(model, x, b.diffuse, b.specular, cfg.loss)
+            z_target = None
+            if distil:
+                with torch.no_grad():
+                    z_target = ae.encode(self._ae_inputs(ae, b))
+            eq3 = self.current_step >= cfg.loss.distill_steps
+            return moe_loss(model, x, b.diffuse, b.specular, cfg.loss, sparse(b) if eq3 else None, z_target, z_scale,
+                            eq3=eq3)
 
         info = self._loop("main", model, opt, gen, step_fn,
                           lambda: validate_main(model, self.val, cfg), start_step, start_wall, cfg.main.steps,
