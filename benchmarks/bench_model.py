@@ -77,7 +77,10 @@ def decode_errors(dif_hat, spe_hat, dif, spe, led_pos) -> dict:
     has = spe.max(1) > 0
     peak = np.linalg.norm(led_pos[spe_hat.argmax(1)] - led_pos[spe.argmax(1)], axis=1)[has]
     s_rel, d_rel = rel(spe_hat, spe)[has], rel(dif_hat, dif)
-    return {"specular_rel_l2_median": float(np.median(s_rel)), "specular_rel_l2_p90": float(np.percentile(s_rel, 90)),
+    # Eq. 3 of the top-1 prediction, as the trainer's validation loss (lambda_d = 1, lambda_s = 0.05)
+    log_hat = np.log1p(np.maximum(spe_hat, -1 + 1e-6))
+    eq3 = ((dif_hat - dif) ** 2).sum(1) + 0.05 * ((log_hat - np.log1p(spe)) ** 2).sum(1)
+    return {"eq3_mean": float(eq3.mean()), "specular_rel_l2_median": float(np.median(s_rel)), "specular_rel_l2_p90": float(np.percentile(s_rel, 90)),
             "peak_mm_median": float(np.median(peak)), "peak_within_30mm": float(np.mean(peak <= 30.0)),
             "diffuse_rel_l2_median": float(np.median(d_rel))}
 
@@ -192,7 +195,7 @@ def format_set(name: str, row: dict, n: int) -> str:
     lines = [f"## {name} ({n} texels, {row['seconds']} s)", "",
              f"decode: specular rel. L2 median {d['specular_rel_l2_median']:.3f} (p90 {d['specular_rel_l2_p90']:.3f}), "
              f"peak within 30 mm {100 * d['peak_within_30mm']:.0f} % (median {d['peak_mm_median']:.1f} mm), "
-             f"diffuse rel. L2 median {d['diffuse_rel_l2_median']:.3f}"]
+             f"diffuse rel. L2 median {d['diffuse_rel_l2_median']:.3f}, Eq. 3 (top-1) mean {d['eq3_mean']:.3f}"]
     if "decode_autoencoder" in row:
         a = row["decode_autoencoder"]
         lines.append(f"autoencoder round trip: specular rel. L2 median {a['specular_rel_l2_median']:.3f}, "

@@ -32,8 +32,11 @@ def random_materials(rng, n: int, sample_size_mm=(200.0, 200.0), max_tilt_deg: f
     return pos, normal, tangent, ax, ay, rho_d, rho_s
 
 
-def simulated_measurements(device, patterns, n: int, rng, chunk: int = 2048) -> np.ndarray:
-    """Gray measurements (n, K) float32 of random materials under ``patterns`` (K, L) on ``device``."""
+def simulated_measurements(device, patterns, n: int, rng, chunk: int = 2048, with_positions: bool = False):
+    """Gray measurements (n, K) float32 of random materials under ``patterns`` (K, L) on ``device``.
+
+    ``with_positions``: return ``(measurements, positions_mm (n, 3))`` (for models that take positions).
+    """
     rig = Rig.from_device(device)
     P = np.asarray(patterns, np.float64)
     mats = [a.astype(np.float32) for a in random_materials(rng, n, device.sample_size_mm)]
@@ -41,7 +44,7 @@ def simulated_measurements(device, patterns, n: int, rng, chunk: int = 2048) -> 
     for s in range(0, n, chunk):
         sl = slice(s, min(s + chunk, n))
         out[sl] = full_lumitexel(rig, *(a[sl] for a in mats)) @ P.T
-    return out
+    return (out, mats[0]) if with_positions else out
 
 
 def simulated_batch(device, patterns, n: int, rng, chunk: int = 2048):

@@ -41,12 +41,12 @@ def shipped(request):
 
     net = load_model(MODELS / name)
     device = load_device("builtin:lightstage-12288")
-    m = simulated_measurements(device, net.patterns(), 768, np.random.default_rng(7))
-    return name, net, device, m
+    m, pos = simulated_measurements(device, net.patterns(), 768, np.random.default_rng(7), with_positions=True)
+    return name, net, device, m, (pos if net.use_position else None)
 
 
 def test_card(shipped):
-    name, net, device, _ = shipped
+    name, net, device, _, _ = shipped
     arch, K, n = PACKAGES[name]
     c = net.card
     assert (c["architecture"], c["n_patterns"], c["n_experts"]) == (arch, K, n)
@@ -69,12 +69,13 @@ def test_parity_with_contract_reference(shipped):
     onnx = pytest.importorskip("onnx")
     from svbrdf_tool.export.graph import weights_from_model
 
-    name, net, _, m = shipped
+    name, net, _, m, pos = shipped
     w = weights_from_model(onnx.load(str(net.path / "model.onnx")))
-    e_all = net.run(m, outputs=["expert"])["expert"]
+    e_all = net.run(m, pos, outputs=["expert"])["expert"]
     rows = np.concatenate([np.flatnonzero(e_all == e)[:6] for e in np.unique(e_all)])
-    out = net.run(m[rows])
-    d, s, e, g, pr = reference_forward(w, m[rows])
+    at = lambda p: None if p is None else p[rows]
+    out = net.run(m[rows], at(pos))
+    d, s, e, g, pr = reference_forward(w, m[rows], at(pos))
     top2 = np.sort(pr, axis=1)[:, -2:]
     clear = (top2[:, 1] - top2[:, 0] > 1e-6) if pr.shape[1] > 1 else np.ones(len(rows), bool)
     assert clear.mean() > 0.9
@@ -87,7 +88,7 @@ def test_parity_with_contract_reference(shipped):
 
 
 def test_parity_with_trained_torch_model(shipped):
-    name, net, _, m = shipped
+    name, net, _, m, pos = shipped
     run = RUNS / name
     if not (run / "model.pt").is_file():
         pytest.skip(f"runs/{name} (the training run) is not here")
@@ -95,10 +96,10 @@ def test_parity_with_trained_torch_model(shipped):
     from svbrdf_tool.training.checkpoint import load_trained_model
 
     model, _ = load_trained_model(run)
-    d, s, e, g = model.predict(torch.from_numpy(m))
+    d, s, e, g = model.predict(torch.from_numpy(m), None if pos is None else torch.from_numpy(pos))
     e = e.numpy()
     rows = np.concatenate([np.flatnonzero(e == k)[:6] for k in np.unique(e)])
-    out = net.run(m[rows])
+    out = net.run(m[rows], None if pos is None else pos[rows])
     assert np.array_equal(out["expert"], e[rows])
     assert relative_error(out["diffuse"], d.numpy()[rows]) <= RTOL_LUMITEXEL
     assert relative_error(out["specular"], s.numpy()[rows]) <= RTOL_LUMITEXEL
