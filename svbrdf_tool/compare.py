@@ -63,8 +63,14 @@ def _stats(x) -> dict:
     return {"median": float(np.median(x)), "p90": float(np.percentile(x, 90)), "mean": float(np.mean(x))}
 
 
-def compare(recon: SVBRDF, gt: SVBRDF) -> dict:
-    """Error statistics of ``recon`` against ``gt`` (see the module docstring)."""
+def texel_errors(recon: SVBRDF, gt: SVBRDF) -> dict:
+    """Per-texel errors of ``recon`` against ``gt`` over the texels valid in both.
+
+    Returns ``mask`` (R, R) bool (those texels, ``gt`` resampled to ``recon``'s grid) and,
+    one row per texel of ``mask`` in row-major order: ``normal_deg`` (N,), ``tangent_deg``
+    (N,), ``anisotropic`` (N,) bool, ``alpha_rel`` (N, 2) (after matching the axis order),
+    ``rho_d_abs`` (N, 3) and ``rho_s_rel`` (N, 3), NaN where the ground truth rho_s <= 0.05.
+    """
     gt = resample_to(gt, recon.resolution)
     m = recon.mask & gt.mask
     if not m.any():
@@ -78,18 +84,36 @@ def compare(recon: SVBRDF, gt: SVBRDF) -> dict:
     ra2 = np.where(swapped, rb, ra)
     rb2 = np.where(swapped, ra, rb)
     t_err = np.where(swapped, 90 - t_err, t_err)
-    aniso = np.maximum(ga, gb) / np.minimum(ga, gb) >= ANISOTROPIC_RATIO
-    alpha_rel = np.concatenate([np.abs(ra2 - ga) / ga, np.abs(rb2 - gb) / gb])
-    rd = np.abs(recon.diffuse_albedo[m] - gt.diffuse_albedo[m]).ravel()
     gs = gt.specular_albedo[m]
     sel = gs > 0.05
-    rs = (np.abs(recon.specular_albedo[m] - gs)[sel] / gs[sel]).ravel()
+    rs = np.full(gs.shape, np.nan, gs.dtype)
+    np.divide(np.abs(recon.specular_albedo[m] - gs), gs, out=rs, where=sel)
     return {
-        "texels": int(m.sum()),
-        "normal_deg": _stats(n_err),
-        "tangent_deg_anisotropic": _stats(t_err[aniso]),
-        "anisotropic_texels": int(aniso.sum()),
-        "alpha_rel": _stats(alpha_rel),
-        "rho_d_abs": _stats(rd),
-        "rho_s_rel": _stats(rs),
+        "mask": m,
+        "normal_deg": n_err,
+        "tangent_deg": t_err,
+        "anisotropic": np.maximum(ga, gb) / np.minimum(ga, gb) >= ANISOTROPIC_RATIO,
+        "alpha_rel": np.stack([np.abs(ra2 - ga) / ga, np.abs(rb2 - gb) / gb], -1),
+        "rho_d_abs": np.abs(recon.diffuse_albedo[m] - gt.diffuse_albedo[m]),
+        "rho_s_rel": rs,
     }
+
+
+def error_statistics(errors: dict) -> dict:
+    """The statistics :func:`compare` reports, from :func:`texel_errors`' per-texel errors."""
+    aniso = errors["anisotropic"]
+    rs = errors["rho_s_rel"]
+    return {
+        "texels": int(errors["mask"].sum()),
+        "normal_deg": _stats(errors["normal_deg"]),
+        "tangent_deg_anisotropic": _stats(errors["tangent_deg"][aniso]),
+        "anisotropic_texels": int(aniso.sum()),
+        "alpha_rel": _stats(errors["alpha_rel"].T.ravel()),  # every ax error, then every ay error
+        "rho_d_abs": _stats(errors["rho_d_abs"].ravel()),
+        "rho_s_rel": _stats(rs[~np.isnan(rs)]),
+    }
+
+
+def compare(recon: SVBRDF, gt: SVBRDF) -> dict:
+    """Error statistics of ``recon`` against ``gt`` (see the module docstring)."""
+    return error_statistics(texel_errors(recon, gt))
