@@ -1,4 +1,4 @@
-"""The MaterialX network of the material: glTF PBR (``gltf_pbr``) reading the glTF textures.
+"""The MaterialX networks of the material: glTF PBR (``gltf_pbr``) reading the glTF textures, and OpenPBR.
 
 Why ``gltf_pbr`` (``ND_gltf_pbr_surfaceshader``) rather than ``standard_surface`` or
 ``open_pbr_surface``: it is MaterialX's definition of exactly the glTF 2.0 material
@@ -10,8 +10,14 @@ r^2``) is the one :mod:`.textures` inverts exactly, and the library's
 ``anisotropy_rotation``.  ``standard_surface`` would need a different, lossy mapping
 (``specular_anisotropy`` is an aspect parameter with its own curve, and
 ``specular_rotation`` a scalar angle in [0, 1] whose wrap-around cannot be filtered);
-OpenPBR takes the direction from the geometric tangent only.  With gltf_pbr, USD and
-glTF carry the same numbers.
+OpenPBR has no rotation input (its direction is ``geometry_tangent``).  With gltf_pbr, USD
+and glTF carry the same numbers.
+
+:func:`openpbr_network` describes the same material as ``open_pbr_surface`` (MaterialX
+1.39, OpenPBR 1.1.1) for the standalone ``*_openpbr.mtlx`` beside the ``.mtlx``: the same
+textures, plus a roughness/anisotropy texture and a tangent texture of its own where the
+material is anisotropic (the mapping: :func:`.textures.openpbr_from_alphas`,
+docs/materials.md).
 
 The network is described once (:func:`network`) and emitted both as UsdShade
 ``Shader`` prims (:mod:`.usd`, render context ``mtlx``) and as a standalone ``.mtlx``
@@ -28,6 +34,7 @@ from dataclasses import dataclass, field
 
 MTLX_VERSION = "1.39"
 SURFACE_NODEDEF = "ND_gltf_pbr_surfaceshader"
+OPENPBR_NODEDEF = "ND_open_pbr_surface_surfaceshader"
 
 
 @dataclass
@@ -51,6 +58,36 @@ class Conn:
     output: str
 
 
+_CLAMP = {"uaddressmode": ("string", "clamp"), "vaddressmode": ("string", "clamp")}
+
+
+def _base_color_image(file: str) -> Node:
+    return Node("base_color_image", "gltf_colorimage", "ND_gltf_colorimage", "multioutput",
+                {"file": ("filename", file)}, {"file": "srgb_texture"}, {"outcolor": "color3", "outa": "float"})
+
+
+def _vector_map(name: str, file: str) -> Node:
+    """A tangent-space vector texture (``v * 0.5 + 0.5``) turned into a world-space unit vector."""
+    return Node(name, "gltf_normalmap", "ND_gltf_normalmap_vector3_1_0", "vector3",
+                {"file": ("filename", file), **_CLAMP}, outputs={"out": "vector3"})
+
+
+def _raw_image(name: str, file: str, mtype: str = "vector3") -> Node:
+    return Node(name, "gltf_image", f"ND_gltf_image_{mtype}_{mtype}_1_0", mtype,
+                {"file": ("filename", file), **_CLAMP}, outputs={"out": mtype})
+
+
+def _channels(name: str, source: str) -> Node:
+    return Node(name, "separate3", "ND_separate3_vector3", "multioutput", {"in": ("vector3", Conn(source, "out"))},
+                outputs={"outx": "float", "outy": "float", "outz": "float"})
+
+
+def _specular_color_image(file: str, factor) -> Node:
+    return Node("specular_color_image", "gltf_image", "ND_gltf_image_color3_color3_1_0", "color3",
+                {"file": ("filename", file), "factor": ("color3", [float(v) for v in factor]), **_CLAMP},
+                {"file": "srgb_texture"}, {"out": "color3"})
+
+
 def network(files: dict, specular_color_factor, masked: bool, anisotropic: bool = True) -> list[Node]:
     """Nodes of the MaterialX network, upstream first; the last is the gltf_pbr surface shader.
 
@@ -59,22 +96,12 @@ def network(files: dict, specular_color_factor, masked: bool, anisotropic: bool 
     ``anisotropic`` (strength 0 everywhere) the anisotropy image is left out and
     ``anisotropy_strength`` keeps its default 0.
     """
-    clamp = {"uaddressmode": ("string", "clamp"), "vaddressmode": ("string", "clamp")}
-    f = [float(v) for v in specular_color_factor]
     nodes = [
-        Node("base_color_image", "gltf_colorimage", "ND_gltf_colorimage", "multioutput",
-             {"file": ("filename", files["base_color"])}, {"file": "srgb_texture"},
-             {"outcolor": "color3", "outa": "float"}),
-        Node("metallic_roughness_image", "gltf_image", "ND_gltf_image_vector3_vector3_1_0", "vector3",
-             {"file": ("filename", files["metallic_roughness"]), **clamp}, outputs={"out": "vector3"}),
-        Node("metallic_roughness_channels", "separate3", "ND_separate3_vector3", "multioutput",
-             {"in": ("vector3", Conn("metallic_roughness_image", "out"))},
-             outputs={"outx": "float", "outy": "float", "outz": "float"}),
-        Node("normal_map", "gltf_normalmap", "ND_gltf_normalmap_vector3_1_0", "vector3",
-             {"file": ("filename", files["normal"]), **clamp}, outputs={"out": "vector3"}),
-        Node("specular_color_image", "gltf_image", "ND_gltf_image_color3_color3_1_0", "color3",
-             {"file": ("filename", files["specular_color"]), "factor": ("color3", f), **clamp},
-             {"file": "srgb_texture"}, {"out": "color3"}),
+        _base_color_image(files["base_color"]),
+        _raw_image("metallic_roughness_image", files["metallic_roughness"]),
+        _channels("metallic_roughness_channels", "metallic_roughness_image"),
+        _vector_map("normal_map", files["normal"]),
+        _specular_color_image(files["specular_color"], specular_color_factor),
     ]
     if anisotropic:
         nodes.append(Node("anisotropy_image", "gltf_anisotropy_image", "ND_gltf_anisotropy_image", "multioutput",
@@ -98,6 +125,63 @@ def network(files: dict, specular_color_factor, masked: bool, anisotropic: bool 
         surface["alpha_mode"] = ("integer", 1)  # MASK
         surface["alpha_cutoff"] = ("float", 0.5)
     nodes.append(Node("gltf_pbr_surface", "gltf_pbr", SURFACE_NODEDEF, "surfaceshader", surface,
+                      outputs={"out": "surfaceshader"}))
+    return nodes
+
+
+def openpbr_specular(specular_color_factor) -> tuple[float, list[float]]:
+    """``(specular_weight, factor)`` of the OpenPBR document: rho_s = specular_weight x specular_color.
+
+    OpenPBR's dielectric reflection is ``specular_color`` x the Fresnel factor of an IOR whose
+    F0 is ``specular_weight`` x F0(1.5) = 0.04 ``specular_weight`` (F90 = 1), and ``specular_color``
+    must lie in [0, 1].  With ``m = max(1, max rho_s)`` over texels and channels,
+    ``specular_weight = m`` and ``specular_color = rho_s / m`` (the specular texture times
+    ``factor = specular_color_factor / m``): F0 = 0.04 rho_s, ours exactly; at grazing
+    incidence ``rho_s / m`` (ours: rho_s), equal wherever m = 1, i.e. for rho_s <= 1.
+    """
+    f = [float(v) for v in specular_color_factor]
+    m = max([1.0] + f)
+    return m, [v / m for v in f]
+
+
+def openpbr_network(files: dict, specular_color_factor, masked: bool, anisotropic: bool = True) -> list[Node]:
+    """Nodes of the OpenPBR network (``ND_open_pbr_surface_surfaceshader``), upstream first.
+
+    ``files`` maps ``base_color``, ``normal``, ``specular_color`` (the textures :func:`network`
+    reads) and, when ``anisotropic``, ``openpbr_roughness`` (R = specular_roughness, G =
+    specular_roughness_anisotropy) and ``openpbr_tangent`` (the axis of the larger alpha,
+    tangent space, as ``geometry_tangent``); else ``preview_roughness`` (``(ax ay)^(1/4)``) is
+    the isotropic ``specular_roughness``.  See :func:`.textures.openpbr_from_alphas` and
+    :func:`openpbr_specular` for the mapping, docs/materials.md for what it preserves.
+    """
+    weight, factor = openpbr_specular(specular_color_factor)
+    nodes = [
+        _base_color_image(files["base_color"]),
+        _vector_map("normal_map", files["normal"]),
+        _specular_color_image(files["specular_color"], factor),
+    ]
+    surface = {
+        "base_weight": ("float", 1.0),
+        "base_color": ("color3", Conn("base_color_image", "outcolor")),
+        "base_metalness": ("float", 0.0),
+        "specular_weight": ("float", weight),
+        "specular_color": ("color3", Conn("specular_color_image", "out")),
+        "specular_ior": ("float", 1.5),
+        "geometry_normal": ("vector3", Conn("normal_map", "out")),
+    }
+    if anisotropic:
+        nodes += [_raw_image("specular_roughness_image", files["openpbr_roughness"]),
+                  _channels("specular_roughness_channels", "specular_roughness_image"),
+                  _vector_map("tangent_map", files["openpbr_tangent"])]
+        surface["specular_roughness"] = ("float", Conn("specular_roughness_channels", "outx"))
+        surface["specular_roughness_anisotropy"] = ("float", Conn("specular_roughness_channels", "outy"))
+        surface["geometry_tangent"] = ("vector3", Conn("tangent_map", "out"))
+    else:
+        nodes.append(_raw_image("specular_roughness_image", files["preview_roughness"], "float"))
+        surface["specular_roughness"] = ("float", Conn("specular_roughness_image", "out"))
+    if masked:
+        surface["geometry_opacity"] = ("float", Conn("base_color_image", "outa"))
+    nodes.append(Node("open_pbr_surface", "open_pbr_surface", OPENPBR_NODEDEF, "surfaceshader", surface,
                       outputs={"out": "surfaceshader"}))
     return nodes
 

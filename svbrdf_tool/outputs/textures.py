@@ -10,7 +10,15 @@ preserved).  Per texel, with ``a_min = min(ax, ay)`` and ``a_max = max(ax, ay)``
     direction d  = the axis of a_max, in the quad's tangent plane (anisotropy RG)
 
 so that glTF's ``alpha_t = mix(r^2, 1, s^2) = a_max`` along ``d`` and
-``alpha_b = r^2 = a_min`` across it (KHR_materials_anisotropy).
+``alpha_b = r^2 = a_min`` across it (KHR_materials_anisotropy).  The OpenPBR MaterialX
+document (:func:`.materialx.openpbr_network`) reads two more textures:
+
+    specular_roughness             r_o = ((a_max^2 + a_min^2) / 2)^(1/4)   (openpbr_roughness R)
+    specular_roughness_anisotropy  a_o = 1 - a_min / a_max                 (openpbr_roughness G)
+    geometry_tangent               the axis of a_max, 3-D, tangent space    (openpbr_tangent RGB)
+
+so that OpenPBR's ``alpha_x = r_o^2 sqrt(2 / (1 + (1 - a_o)^2)) = a_max`` along the
+tangent and ``alpha_y = (1 - a_o) alpha_x = a_min`` across it.
 
 Frames.  The quad's tangent frame is the flat sample's ``(t0, b0, n0) = (+x, +y,
 +z)`` of the device frame (docs/design.md section 2), so the maps' world-frame vectors
@@ -62,6 +70,10 @@ class MaterialTextures:
     specular_color_factor : (3,) float  per-channel maximum of rho_s (0 where a channel is all 0).
     preview_roughness : (R, R) uint16  linear isotropic roughness ``(ax ay)^(1/4)`` (alpha = the
         geometric mean of ax and ay) for models without anisotropy (UsdPreviewSurface).
+    openpbr_roughness : (R, R, 3) uint16  linear; R = OpenPBR ``specular_roughness``, G =
+        ``specular_roughness_anisotropy`` (:func:`openpbr_from_alphas`), B = 0.
+    openpbr_tangent : (R, R, 3) uint16  linear; the unit axis of the larger alpha (3-D, perpendicular
+        to n, the stored tangent's or bitangent's sign) mapped by ``d * 0.5 + 0.5``.
     masked : bool  whether ``base_color`` carries an alpha mask.
     anisotropic : bool  whether the writers carry the anisotropy (see ``encode_textures``'s
         ``anisotropy`` mode); when False they leave it out and glTF viewers use the isotropic
@@ -78,6 +90,8 @@ class MaterialTextures:
     masked: bool
     anisotropic: bool = True
     stats: dict = field(default_factory=dict)
+    openpbr_roughness: np.ndarray | None = None
+    openpbr_tangent: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------- scalar maps
@@ -110,6 +124,36 @@ def alphas_from_anisotropy(roughness, strength):
     r2 = np.asarray(roughness, np.float64) ** 2
     s2 = np.asarray(strength, np.float64) ** 2
     return r2, r2 * (1.0 - s2) + s2
+
+
+def openpbr_from_alphas(ax, ay):
+    """OpenPBR ``(specular_roughness, specular_roughness_anisotropy)`` from GGX alphas (any shape).
+
+    The inverse of MaterialX's ``open_pbr_anisotropy`` (``alpha_x = r^2 sqrt(2 / (1 + (1 - a)^2))``,
+    ``alpha_y = (1 - a) alpha_x``) with ``alpha_x = a_max`` along the tangent:
+    ``r = ((a_max^2 + a_min^2) / 2)^(1/4)``, ``a = 1 - a_min / a_max``.
+
+    >>> r, a = openpbr_from_alphas(0.04, 0.25)
+    >>> round(float(r), 6), round(float(a), 6)
+    (0.423114, 0.84)
+    """
+    ax = np.asarray(ax, np.float64)
+    ay = np.asarray(ay, np.float64)
+    a_min = np.minimum(ax, ay)
+    a_max = np.maximum(ax, ay)
+    return ((a_max ** 2 + a_min ** 2) / 2.0) ** 0.25, 1.0 - a_min / a_max
+
+
+def alphas_from_openpbr(roughness, anisotropy):
+    """Inverse of :func:`openpbr_from_alphas`, as ``open_pbr_anisotropy`` computes it: ``(a_min, a_max)``.
+
+    >>> [round(float(a), 9) for a in alphas_from_openpbr(*openpbr_from_alphas(0.04, 0.25))]
+    [0.04, 0.25]
+    """
+    r2 = np.asarray(roughness, np.float64) ** 2
+    keep = 1.0 - np.asarray(anisotropy, np.float64)
+    a_max = r2 * np.sqrt(2.0 / (1.0 + keep ** 2))
+    return keep * a_max, a_max
 
 
 def _q16(x01: np.ndarray) -> np.ndarray:
@@ -271,6 +315,7 @@ def encode_textures(svbrdf, source=None, anisotropy: str = "auto") -> MaterialTe
     carried = {"auto": bool(anisotropy[..., 2][mask].max() > 0), "always": True, "never": False}[mode]
     if mode == "never":
         roughness = preview
+    r_open, a_open = openpbr_from_alphas(m["ax"], m["ay"])
     return MaterialTextures(
         base_color=base,
         metallic_roughness=_q16(np.stack([one, roughness, zero], -1)),
@@ -281,6 +326,8 @@ def encode_textures(svbrdf, source=None, anisotropy: str = "auto") -> MaterialTe
         preview_roughness=_q16(preview),
         masked=masked,
         anisotropic=carried,
+        openpbr_roughness=_q16(np.stack([r_open, a_open, zero], -1)),
+        openpbr_tangent=_q16(d3 * 0.5 + 0.5),
         stats={
             "resolution": int(res),
             "valid_texels": int(mask.sum()),

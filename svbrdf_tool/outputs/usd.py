@@ -1,8 +1,10 @@
 """USD writer: the sample quad bound to a material with two networks (usd-core).
 
 ``write_usd(svbrdf, "material.usda")`` writes ``material.usda``, its PNG textures
-(``material_usd_*.png``) and ``material.mtlx`` (the MaterialX network as a standalone
-document) beside it; ``write_usd(svbrdf, "material.usdz")`` writes one USDZ package
+(``material_usd_*.png``), ``material.mtlx`` (the MaterialX network as a standalone
+document) and ``material_openpbr.mtlx`` (the same material as MaterialX 1.39's
+``open_pbr_surface``, reading the same textures plus ``material_openpbr_*.png`` where it is
+anisotropic) beside it; ``write_usd(svbrdf, "material.usdz")`` writes one USDZ package
 (UsdUtils.CreateNewUsdzPackage) holding the layer and its textures.
 
 Stage: ``upAxis = "Y"``, ``metersPerUnit = 1``, the same geometry as the glTF file
@@ -223,7 +225,22 @@ def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, sourc
                 raise OutputError("USDZ packaging failed", path)
         else:
             mtlx.write_mtlx(nodes, f"M_{_identifier(name)}", st.path(f"{path.stem}.mtlx"))
+            _write_openpbr(st, path.stem, tex, files, name)
     return path
+
+
+OPENPBR_SLOTS = (("openpbr_roughness", "roughness"), ("openpbr_tangent", "tangent"))
+"""Textures only the OpenPBR document reads (anisotropic materials): (key in MaterialTextures, file-name part)."""
+
+
+def _write_openpbr(st, stem: str, tex: MaterialTextures, files: dict, name: str) -> None:
+    """``STEM_openpbr.mtlx`` (:func:`.materialx.openpbr_network`) and its own textures, staged in ``st``."""
+    own = {key: f"{stem}_openpbr_{part}.png" for key, part in OPENPBR_SLOTS} if tex.anisotropic else {}
+    for key, file in own.items():
+        write_texture_png(st.path(file), getattr(tex, key), "linear16")
+    nodes = mtlx.openpbr_network({k: f"./{v}" for k, v in {**files, **own}.items()}, tex.specular_color_factor,
+                                 tex.masked, tex.anisotropic)
+    mtlx.write_mtlx(nodes, f"M_{_identifier(name)}_openpbr", st.path(f"{stem}_openpbr.mtlx"))
 
 
 def _identifier(name: str) -> str:

@@ -232,7 +232,8 @@ def test_usdz_package_holds_layer_and_textures(tmp_path):
 
 def test_usda_files_and_atomic_failure(tmp_path, monkeypatch):
     write_usd(brushed_metal(8), tmp_path / "m.usda")
-    assert sorted(os.listdir(tmp_path)) == sorted(["m.usda", "m.mtlx"] + [f"m_usd_{p}.png" for p in (
+    assert sorted(os.listdir(tmp_path)) == sorted(["m.usda", "m.mtlx", "m_openpbr.mtlx", "m_openpbr_roughness.png",
+                                                   "m_openpbr_tangent.png"] + [f"m_usd_{p}.png" for p in (
         "baseColor", "metallicRoughness", "normal", "anisotropy", "specularColor", "roughnessPreview")])
     import svbrdf_tool.outputs.materialx as mtlx
 
@@ -249,3 +250,100 @@ def test_usda_files_and_atomic_failure(tmp_path, monkeypatch):
     bad.normal = bad.normal * 3
     with pytest.raises(InputError, match="not unit length"):
         write_usd(bad, tmp_path / "y.usda")
+
+
+# ---------------------------------------------------------------- OpenPBR (m_openpbr.mtlx)
+def _openpbr_doc(path):
+    import MaterialX as mx
+
+    doc = mx.createDocument()
+    mx.readFromXmlFile(doc, str(path))
+    return doc
+
+
+def _generate_glsl(path) -> str:
+    import MaterialX as mx
+    from MaterialX import PyMaterialXGenGlsl as mx_glsl
+    from MaterialX import PyMaterialXGenShader as mx_gen
+
+    from svbrdf_tool.outputs.materialx import load_standard_libraries
+
+    doc = _openpbr_doc(path)
+    doc.importLibrary(load_standard_libraries())
+    gen = mx_glsl.GlslShaderGenerator.create()
+    ctx = mx_gen.GenContext(gen)
+    ctx.registerSourceCodeSearchPath(mx.getDefaultDataSearchPath())
+    name = next(m.getName() for m in doc.getMaterialNodes())
+    return gen.generate(name, doc.getNode(name), ctx).getSourceCode(mx_gen.PIXEL_STAGE)
+
+
+def test_openpbr_mapping_round_trip_over_the_alpha_range():
+    """open_pbr_anisotropy(openpbr_from_alphas(ax, ay)) = (a_max, a_min): exact up to rounding, and within
+    1.4e-5 (docs/materials.md) after 16-bit storage of specular_roughness and its anisotropy."""
+    from svbrdf_tool.outputs.textures import Q16, alphas_from_openpbr, openpbr_from_alphas
+
+    g = np.linspace(0.006, 0.503, 401)
+    ax, ay = np.meshgrid(g, g)
+    r, a = openpbr_from_alphas(ax, ay)
+    assert 0 < r.min() and r.max() <= 1 and 0 <= a.min() and a.max() < 1  # the spec's [0, 1] ranges
+    a_min, a_max = alphas_from_openpbr(r, a)
+    np.testing.assert_allclose(a_max, np.maximum(ax, ay), rtol=1e-14)
+    np.testing.assert_allclose(a_min, np.minimum(ax, ay), rtol=1e-14)
+    q = lambda v: np.round(v * Q16) / Q16
+    a_min, a_max = alphas_from_openpbr(q(r), q(a))
+    assert np.abs(a_max - np.maximum(ax, ay)).max() < 1.4e-5 and np.abs(a_min - np.minimum(ax, ay)).max() < 1.4e-5
+
+
+def test_openpbr_document_reads_the_alphas_and_the_tangent(tmp_path):
+    """The textures the OpenPBR document reads give back the maps' alphas, the axis of the larger one
+    (tangent space, 3-D) and rho_s = specular_weight x specular_color."""
+    from svbrdf_tool.outputs.materialx import openpbr_specular
+    from svbrdf_tool.outputs.textures import Q16, alphas_from_openpbr, checked_maps
+
+    sv = brushed_metal(16)
+    write_usd(sv, tmp_path / "m.usda")
+    ok, msg = validate_mtlx(tmp_path / "m_openpbr.mtlx")
+    assert ok, msg
+    doc = _openpbr_doc(tmp_path / "m_openpbr.mtlx")
+    surf = doc.getNode("open_pbr_surface")
+    assert surf.getNodeDefString() == "ND_open_pbr_surface_surfaceshader"
+    assert surf.getInput("specular_roughness").getNodeName() == "specular_roughness_channels"
+    assert surf.getInput("specular_roughness").getOutputString() == "outx"
+    assert surf.getInput("specular_roughness_anisotropy").getOutputString() == "outy"
+    assert surf.getInput("geometry_tangent").getNodeName() == "tangent_map"
+    m = checked_maps(sv)
+    codes = read_codes(tmp_path / "m_openpbr_roughness.png") / Q16
+    a_min, a_max = alphas_from_openpbr(codes[..., 0], codes[..., 1])
+    assert np.abs(a_max - np.maximum(m["ax"], m["ay"])).max() < 1.4e-5
+    assert np.abs(a_min - np.minimum(m["ax"], m["ay"])).max() < 1.4e-5
+    d = read_codes(tmp_path / "m_openpbr_tangent.png") / Q16 * 2 - 1
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    axis = np.where((m["ax"] >= m["ay"])[..., None], m["t"], np.cross(m["n"], m["t"]))
+    assert np.abs(np.sum(d * axis, -1)).min() > 1 - 1e-8  # the same axis, to 16-bit precision
+    assert np.abs(np.sum(d * m["n"], -1)).max() < 1e-4  # in the shading plane
+    weight = float(surf.getInput("specular_weight").getValueString())
+    factor = np.array(doc.getNode("specular_color_image").getInput("factor").getValue().asTuple())
+    tex = encode_textures(sv)
+    w, f = openpbr_specular(tex.specular_color_factor)
+    assert weight == pytest.approx(w) and list(factor) == pytest.approx(f, rel=1e-6)
+    np.testing.assert_allclose(weight * factor, tex.specular_color_factor, rtol=1e-6)
+    assert weight > 1 and weight == pytest.approx(float(m["rho_s"].max())) and factor.max() == pytest.approx(1.0)
+    assert "tangent_map" in _generate_glsl(tmp_path / "m_openpbr.mtlx")
+
+
+def test_openpbr_document_of_an_isotropic_material(tmp_path):
+    write_usd(isotropic_plastic(8), tmp_path / "m.usda")
+    ok, msg = validate_mtlx(tmp_path / "m_openpbr.mtlx")
+    assert ok, msg
+    text = (tmp_path / "m_openpbr.mtlx").read_text()
+    assert "anisotropy" not in text and "geometry_tangent" not in text and "./m_usd_roughnessPreview.png" in text
+    assert not list(tmp_path.glob("m_openpbr_*.png"))
+    assert "open_pbr_surface" in _generate_glsl(tmp_path / "m_openpbr.mtlx")
+
+
+def test_openpbr_document_of_a_masked_material_carries_the_opacity(tmp_path):
+    write_usd(brushed_metal(16, mask_border=3), tmp_path / "m.usda")
+    ok, msg = validate_mtlx(tmp_path / "m_openpbr.mtlx")
+    assert ok, msg
+    opacity = _openpbr_doc(tmp_path / "m_openpbr.mtlx").getNode("open_pbr_surface").getInput("geometry_opacity")
+    assert opacity.getNodeName() == "base_color_image" and opacity.getOutputString() == "outa"
