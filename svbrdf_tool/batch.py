@@ -7,7 +7,9 @@ no folder in place (outputs are written atomically; its hidden temp folder
 ``.NAME.tmp-*`` is removed) and is redone from scratch, and so is one whose
 folder holds an incomplete or unreadable ``report.json``.  A folder at the
 output path that is not an svbrdf-tool output is never deleted: that scan
-fails with a one-line error.
+fails with a one-line error.  An output folder that is, contains or lies inside
+any scan, the model or the patterns file of the batch refuses the whole batch
+before anything is written (:mod:`svbrdf_tool.safety`).
 One failing scan is recorded with its one-line error and the others go on.
 The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json``.
 """
@@ -166,9 +168,14 @@ def batch(
     if executor not in ("local", "ray"):
         raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
     out_root = Path(out_root)
+    outs = [str(out_root / n) for n in output_names(scans)]
+    # before anything is created: no output folder may be, contain or lie inside any input of the batch
+    from .reconstruct import reconstruction_inputs
+    from .safety import check_output
+
+    check_output(outs, reconstruction_inputs(scans, model, reconstruct_kwargs.get("patterns")))
     out_root.mkdir(parents=True, exist_ok=True)
     _clean_leftovers(out_root)
-    outs = [str(out_root / n) for n in output_names(scans)]
     items: list[BatchItem | None] = [None] * len(scans)
     todo = []
     for i, (s, o) in enumerate(zip(scans, outs)):

@@ -2,7 +2,9 @@
 
 A failed or interrupted run leaves nothing half-written in place, and an earlier
 output at the same path stays untouched until the new one is complete (if the
-final swap itself fails, the earlier output is moved back).
+final swap itself fails, the earlier output is moved back).  What the target may
+be (never an input, never a scan, model or device folder) is checked first, by
+:mod:`svbrdf_tool.safety`.
 """
 
 from __future__ import annotations
@@ -16,28 +18,24 @@ import uuid
 from pathlib import Path
 
 from .errors import OutputError
-
-
-def _is_replaceable(path: Path, marker: str) -> bool:
-    if not path.exists():
-        return True
-    if not path.is_dir():
-        return False
-    if not any(path.iterdir()):
-        return True
-    return (path / marker).is_file()
+from .safety import check_output, check_replaceable
 
 
 @contextlib.contextmanager
-def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", overwrite: bool = False):
+def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", overwrite: bool = False,
+                      inputs=()):
     """Yield a temp folder; on success it replaces ``target`` in one rename.
 
-    ``target`` may already exist only if it is empty, holds ``marker`` (an earlier
-    output of ours), or ``overwrite`` is set; otherwise :class:`OutputError`.
+    Before anything is created: ``target`` must not be, contain or lie inside any
+    ``(label, path)`` of ``inputs`` (:func:`svbrdf_tool.safety.check_output`), and
+    may already exist only if it is empty, an earlier output whose ``marker`` file
+    names our format, or ``overwrite`` is set, and never if it holds a scan.json,
+    card.json or device.json of something else (:func:`svbrdf_tool.safety.check_replaceable`);
+    otherwise :class:`OutputError`.
     """
+    check_output(target, inputs)
+    check_replaceable(target, marker, overwrite)
     target = Path(target).absolute()
-    if not overwrite and not _is_replaceable(target, marker):
-        raise OutputError(f"exists and is not an earlier svbrdf-tool output (no {marker}); refusing to overwrite", target)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -64,7 +62,10 @@ def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", ov
             raise OutputError("no space left on device; nothing was written", target) from None
         raise OutputError(f"cannot write output ({e.strerror or e})", getattr(e, "filename", None) or target) from None
     if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        if old.is_symlink():  # the target was a link to a folder: the link was replaced, not its folder
+            old.unlink()
+        else:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def write_json(path: str | os.PathLike, doc) -> None:

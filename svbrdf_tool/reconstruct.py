@@ -489,6 +489,7 @@ def reconstruct(
         expert=expert.reshape(R, R),
         gate=gate.reshape(R, R),
         sample_size_mm=np.asarray(device.sample_size_mm, float),
+        sources=tuple(reconstruction_inputs(scan_dir, model_dir, patterns)),
     )
     timer.add("total", time.perf_counter() - t_all)
     m = mask
@@ -545,18 +546,36 @@ def _status_summary(status_counts) -> dict:
     return out
 
 
+def reconstruction_inputs(scan_dir, model=None, patterns=None) -> list[tuple[str, str]]:
+    """``(label, path)`` of what a reconstruction reads: the output must stay clear of them (:mod:`.safety`).
+
+    ``scan_dir`` is one scan or a list of them (a batch).  A scan's frames, device file
+    and patterns file lie inside its folder (scan paths that resolve outside it are
+    refused when the scan is read).
+    """
+    from .safety import path_input, scan_folder
+
+    scans = scan_dir if isinstance(scan_dir, (list, tuple)) else [scan_dir]
+    model_dir = os.fspath(model) if model is not None else os.fspath(default_model_dir())
+    return [("scan folder", scan_folder(s)) for s in scans] + [("model package", model_dir),
+                                                               path_input("patterns file", patterns)]
+
+
 def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True, overwrite: bool = False, **kwargs) -> Path:
     """Run :func:`reconstruct` and write the whole output folder atomically.
 
     Writes ``maps/``, ``previews/``, ``viz/`` (gating pictures), ``material.gltf``
     (+ textures) and ``material.usda`` when ``materials``, and ``report.json``.
-    Returns the output folder.
+    Returns the output folder.  ``out_dir`` must not be, contain or lie inside the
+    scan, the model or the patterns file, and ``overwrite`` never replaces a scan,
+    model or device folder (:mod:`svbrdf_tool.safety`).
     """
     from .outdir import atomic_output_dir, write_json
     from .viz import write_gating_pictures
 
     collect: dict = {}
-    with atomic_output_dir(out_dir, overwrite=overwrite) as tmp:
+    inputs = reconstruction_inputs(scan_dir, model, kwargs.get("patterns"))
+    with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs) as tmp:
         svbrdf = reconstruct(scan_dir, model=model, _collect=collect, **kwargs)
         report = svbrdf.meta.pop("report")
         svbrdf.meta = {"device_fingerprint": report["inputs"]["device_fingerprint"], "source": "reconstruct"}

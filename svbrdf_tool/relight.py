@@ -48,6 +48,7 @@ from .device import Device, load_device
 from .errors import InputError, MismatchError, OutputError
 from .io.images import srgb_encode, write_exr, write_png8
 from .patterns import load_patterns, patterns_sha256
+from .safety import check_output, device_inputs, path_input, scan_folder
 from .svbrdf import SVBRDF
 
 UNITS = ("device", "camera")
@@ -235,6 +236,8 @@ def write_image(path, image: np.ndarray, mask: np.ndarray | None = None) -> Path
         raise OutputError("output must end in .exr (linear float) or .png (sRGB preview)", path)
     if not path.parent.exists():
         raise OutputError("the output folder does not exist", path.parent)
+    if path.is_dir():
+        raise OutputError("is a folder; the output is an image file", path)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     try:
         if suffix == ".exr":
@@ -260,7 +263,10 @@ def relight_to_file(recon_dir, output, device=None, pattern=None, row=None, led=
 
     t0 = time.perf_counter()
     sv = load_maps(recon_dir)
-    dev = load_device(device if device is not None else default_device_for(sv, recon_dir))
+    device = device if device is not None else default_device_for(sv, recon_dir)
+    # before anything is rendered or written: the image must stay clear of every input (svbrdf_tool.safety)
+    check_output(output, [*sv.sources, path_input("patterns file", pattern), *device_inputs(device)])
+    dev = load_device(device)
     p, src = resolve_pattern(dev, pattern=pattern, row=row, led=led, pattern_seed=pattern_seed,
                              pattern_kind=pattern_kind)
     res = relight(sv, dev, p, units=units, exposure_s=exposure_s, camera_scale=camera_scale,
@@ -370,10 +376,14 @@ def validate(recon_dir, scan_dir, capture: int | None = None, holdout: int | Non
         raise InputError(f"downsample must be 1, 2, 4 or 8, got {downsample}")
     out_png = None if output is None else Path(output)
     if out_png is not None:
+        check_output([output, out_png.with_suffix(".json")],
+                     [("maps folder", recon_dir), ("scan folder", scan_folder(scan_dir))])
         if out_png.suffix.lower() != ".png":
             raise OutputError("the validation figure must be a .png", out_png)
         if not out_png.parent.exists():
             raise OutputError("the output folder does not exist", out_png.parent)
+        if out_png.is_dir():
+            raise OutputError("is a folder; the figure is a .png file", out_png)
     scan = load_scan(scan_dir)
     sv = load_maps(recon_dir)
     if capture is not None:

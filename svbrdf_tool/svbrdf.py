@@ -66,6 +66,9 @@ class SVBRDF:
     gate: np.ndarray | None = None
     sample_size_mm: np.ndarray = field(default_factory=lambda: np.array([200.0, 200.0]))
     meta: dict = field(default_factory=dict)
+    sources: tuple = field(default=(), repr=False, compare=False)
+    """``(label, path)`` of the folders and files these maps were read or reconstructed from;
+    :meth:`save` and the material writers never write over them (:mod:`svbrdf_tool.safety`)."""
 
     @property
     def resolution(self) -> int:
@@ -78,7 +81,16 @@ class SVBRDF:
 
     # ------------------------------------------------------------------ I/O
     def save(self, directory: str | os.PathLike, previews: bool = True) -> Path:
-        """Write the maps folder (``maps/``, ``previews/``, ``svbrdf.json``) into ``directory``."""
+        """Write the maps folder (``maps/``, ``previews/``, ``svbrdf.json``) into ``directory``.
+
+        Refused (:class:`~svbrdf_tool.errors.OutputError`, nothing written) when
+        ``directory`` is, contains or lies inside one of :attr:`sources`, or holds a
+        scan.json, card.json or device.json (:mod:`svbrdf_tool.safety`).
+        """
+        from .safety import check_not_protected, check_output
+
+        check_output(directory, self.sources)
+        check_not_protected(directory)
         d = Path(directory)
         (d / "maps").mkdir(parents=True, exist_ok=True)
         write_exr(d / "maps" / MAP_FILES["diffuse_albedo"], self.diffuse_albedo)
@@ -159,6 +171,7 @@ class SVBRDF:
             gate=gate,
             sample_size_mm=np.asarray(meta.get("sample_size_mm", [200.0, 200.0]), float),
             meta={k: v for k, v in meta.items() if k not in ("format", "version")},
+            sources=(("maps folder", os.fspath(d)),),
         )
 
     def texel_parameters(self):

@@ -6,11 +6,13 @@ import sys
 
 import click
 
+from ..safety import FOLDER_RULE_HELP
+
 
 @click.command("batch")
 # Paths are plain strings: the library checks them (a bad scan fails alone, in one line).
 @click.argument("scans", nargs=-1, required=True, type=click.Path(path_type=str))
-@click.option("-o", "--out", "out_root", required=True, type=click.Path(path_type=str), help="Folder that receives one output folder per scan.")
+@click.option("-o", "--out", "out_root", required=True, type=click.Path(path_type=str), help="Folder that receives one output folder per scan. " + FOLDER_RULE_HELP)
 @click.option("--model", type=click.Path(path_type=str), help="Model package folder (default: models/default).")
 @click.option("--jobs", default=1, show_default=True, type=click.IntRange(1, 256), help="Scans at once (local executor).")
 @click.option("--workers", default=None, type=click.IntRange(1, 256), help="Fitting processes per scan (default 2, or 1 with --jobs > 1).")

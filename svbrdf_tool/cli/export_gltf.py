@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import click
 
+from ..safety import FILE_RULE_HELP
+
 
 @click.command("export-gltf")
 @click.argument("recon_dir", type=click.Path(path_type=str))
-@click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
-              help="Output file: .gltf (with .bin and PNG textures beside it) or .glb (one file).")
+@click.option("-o", "--out", "out_path", required=True, type=click.Path(path_type=str),
+              help="Output file: .gltf (with .bin and PNG textures beside it) or .glb (one file). " + FILE_RULE_HELP)
 @click.option("--name", help="Material and node name (default: the output file's stem).")
 @click.option("--anisotropy", type=click.Choice(["auto", "always", "never"]), default="auto", show_default=True,
               help="Carry the anisotropy: auto = unless the maps are isotropic; never = isotropic roughness "

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import click
 
+from ..safety import FILE_RULE_HELP
+
 
 @click.command("export-usd")
 @click.argument("recon_dir", type=click.Path(path_type=str))
-@click.option("-o", "--out", "out_path", required=True, type=click.Path(dir_okay=False),
-              help="Output file: .usda (with PNG textures and a .mtlx beside it) or .usdz (one package).")
+@click.option("-o", "--out", "out_path", required=True, type=click.Path(path_type=str),
+              help="Output file: .usda (with PNG textures and a .mtlx beside it) or .usdz (one package). " + FILE_RULE_HELP)
 @click.option("--name", help="Material name (default: the output file's stem).")
 @click.option("--anisotropy", type=click.Choice(["auto", "always", "never"]), default="auto", show_default=True,
               help="Carry the anisotropy: auto = unless the maps are isotropic; never = isotropic roughness "

@@ -6,14 +6,26 @@ import json
 
 import click
 
+from ..safety import FILE_RULE_HELP
+
 
 @click.command("device-info")
 @click.argument("device", default="builtin:lightstage-12288")
-@click.option("--save", "save_path", type=click.Path(dir_okay=False), help="Also write the device as JSON + NPZ here.")
+@click.option("--save", "save_path", type=click.Path(path_type=str),
+              help="Also write the device as JSON + NPZ here. " + FILE_RULE_HELP)
 def command(device, save_path):
     """Print a summary of DEVICE (a preset name like builtin:lightstage-12288, or a device.json)."""
-    from ..device import load_device
+    from pathlib import Path
 
+    from ..device import load_device
+    from ..errors import OutputError
+    from ..safety import check_output, device_inputs
+
+    if save_path:
+        p = Path(save_path)  # Device.save writes p, p.npz and p_flat_field.exr beside it
+        check_output([save_path, p.with_suffix(".npz"), p.with_name(p.stem + "_flat_field.exr")], device_inputs(device))
+        if p.is_dir():
+            raise OutputError("is a folder; --save takes a file name such as device.json", p)
     d = load_device(device)
     info = {
         "name": d.name,

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import click
 
+from ..safety import FOLDER_RULE_HELP
+
 
 @click.command("reconstruct")
 # Paths are plain strings: the library checks them and names the file in one line.
 @click.argument("scan_dir", type=click.Path(path_type=str))
-@click.option("-o", "--out", "out_dir", required=True, type=click.Path(path_type=str), help="Output folder (replaced atomically).")
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(path_type=str), help="Output folder (replaced atomically). " + FOLDER_RULE_HELP)
 @click.option("--patterns", type=click.Path(path_type=str), help="Patterns .npy; its hash must match the scan and the model.")
 @click.option("--model", type=click.Path(path_type=str), help="Model package folder (default: models/default or $SVBRDF_TOOL_MODEL).")
 @click.option("--resolution", default=1024, show_default=True, type=click.IntRange(8, 8192), help="Texels per side.")
@@ -22,7 +24,7 @@ import click
               help="Decode the specular lumitexel on every LED and fit from all of them (~2x slower inference; "
                    "default: only the LEDs the fit reads, docs/performance.md).")
 @click.option("--no-materials", is_flag=True, help="Skip the glTF/USD materials.")
-@click.option("--overwrite", is_flag=True, help="Replace OUT even if it is not an earlier svbrdf-tool output.")
+@click.option("--overwrite", is_flag=True, help="Replace OUT even if it is not an earlier svbrdf-tool output (never an input, a scan, a model or a device folder).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, threads, executor, address, all_leds,
             no_materials, overwrite, quiet):

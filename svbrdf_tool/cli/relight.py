@@ -6,6 +6,8 @@ import json
 
 import click
 
+from ..safety import FILE_RULE_HELP
+
 
 @click.command("relight")
 @click.argument("recon_dir", type=click.Path(file_okay=False))
@@ -14,7 +16,7 @@ import click
 @click.option("--led", type=click.IntRange(0), help="Or light a single LED (index).")
 @click.option("--pattern-seed", type=int, help="Or a seeded random 8-bit pattern (as simulate's held-out captures).")
 @click.option("--pattern-kind", default="uniform", show_default=True, type=click.Choice(["uniform", "sparse"]), help="Kind of the --pattern-seed pattern (a held-out capture records its own).")
-@click.option("-o", "--out", "output", required=True, type=click.Path(dir_okay=False), help="Image: .exr (linear float) or .png (sRGB preview).")
+@click.option("-o", "--out", "output", required=True, type=click.Path(path_type=str), help="Image: .exr (linear float) or .png (sRGB preview). " + FILE_RULE_HELP)
 @click.option("--device", help="Device preset or device.json (default: the one recorded with the maps, else builtin:lightstage-12288).")
 @click.option("--units", default="device", show_default=True, type=click.Choice(["device", "camera"]), help="device: calibrated device units; camera: camera values per second (x --exposure).")
 @click.option("--exposure", "exposure_s", type=click.FloatRange(0, min_open=True), help="With --units camera: the exposure in seconds.")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from ..safety import FOLDER_RULE_HELP
+
 
 @click.command("simulate")
 @click.option("--material", help="Built-in procedural material: brushed, fabric, leather, paper, wood.")
@@ -11,7 +13,7 @@ import click
 @click.option("--device", default="builtin:lightstage-12288", show_default=True, help="Device preset (builtin:NAME) or device.json.")
 @click.option("--patterns", type=click.Path(dir_okay=False), help="Patterns .npy (#, L); without it, seeded random 8-bit patterns are written.")
 @click.option("--n-patterns", default=12, show_default=True, type=click.IntRange(1, 1024), help="How many random patterns when --patterns is not given.")
-@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Scan folder to write (atomically).")
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(path_type=str), help="Scan folder to write (atomically). " + FOLDER_RULE_HELP)
 @click.option("--resolution", default=1024, show_default=True, type=click.IntRange(1, 8192), help="Texture resolution of the material and of gt/ (texels per side).")
 @click.option("--exposures", default="auto", show_default=True, help="'auto' (per-capture brackets) or a comma-separated list of seconds for every capture.")
 @click.option("--noise/--no-noise", default=True, show_default=True, help="Seeded shot (Poisson, 20000 e- full well) and read (3 e-) noise.")
@@ -23,7 +25,7 @@ import click
 @click.option("--dark", is_flag=True, help="Add a fixed-pattern dark current and write a dark frame.")
 @click.option("--workers", type=click.IntRange(1, 256), help="Rendering processes (default: the CPUs available).")
 @click.option("--chunk", default=256, show_default=True, type=click.IntRange(1, 1 << 16), help="Pixels per rendering chunk (a unit of work of the process pool; the kernel's own work arrays are ~3.5 MB whatever the chunk).")
-@click.option("--overwrite", is_flag=True, help="Replace OUT even if it is not an earlier scan.")
+@click.option("--overwrite", is_flag=True, help="Replace OUT even if it is not an earlier simulated scan (never an input, a captured scan, a model or a device folder).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def command(material, maps_dir, device, patterns, n_patterns, out_dir, resolution, exposures, noise, fmt, seed,
             camera_scale, holdout, holdout_kind, dark, workers, chunk, overwrite, quiet):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shlex
 
 import click
@@ -10,8 +11,10 @@ import click
 @click.command("train")
 @click.option("--config", "config", required=True,
               help="A preset (paper, default, tiny) or a config JSON path.")
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
-              help="Run directory (created; must be empty unless --resume).")
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=str),
+              help="Run directory (created; must be empty unless --resume). Must not be, contain or lie inside "
+                   "--ae-from or the config file, nor hold scan.json, device.json or a model's card.json "
+                   "(docs/production.md).")
 @click.option("--device", "torch_device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
               help="Where torch trains.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest checkpoint.")
@@ -26,6 +29,16 @@ import click
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def command(config, out_dir, torch_device, resume, max_minutes, seed, threads, phases, ae_from, quiet):
     """Train a network for a device and write a run directory (see docs/training.md)."""
+    from ..errors import OutputError
+    from ..safety import check_not_protected, check_output, format_of
+
+    # --out is written into: never the --ae-from run or the config file, nor a scan, model or device folder
+    check_output(out_dir, [("AE run (--ae-from)", ae_from), ("config file", config if os.path.isfile(config) else None)])
+    if os.path.lexists(out_dir) and not os.path.isdir(out_dir):
+        raise OutputError("exists and is not a folder; the run directory must be a folder", out_dir)
+    if os.path.isdir(out_dir):
+        run_card = format_of(os.path.join(out_dir, "card.json")) == "svbrdf-tool/training-card"
+        check_not_protected(out_dir, allowed=("card.json",) if run_card else ())
     try:
         from ..training.config import load_config
         from ..training.trainer import train

@@ -6,13 +6,15 @@ import json
 
 import click
 
+from ..safety import FILE_RULE_HELP
+
 
 @click.command("validate")
 @click.argument("recon_dir", type=click.Path(file_okay=False))
 @click.argument("scan_dir", type=click.Path(file_okay=False))
 @click.option("--capture", type=click.IntRange(0), help="Index into the scan's captures (a pattern the reconstruction saw).")
 @click.option("--holdout", type=click.IntRange(0), help="Or index into the scan's held-out captures (meta.holdout; unseen patterns).")
-@click.option("-o", "--out", "output", type=click.Path(dir_okay=False), help="Figure .png (photo | ours | error); numbers also in the same name .json.")
+@click.option("-o", "--out", "output", type=click.Path(path_type=str), help="Figure .png (photo | ours | error); numbers also in the same name .json. " + FILE_RULE_HELP)
 @click.option("--downsample", default=1, show_default=True, type=click.Choice(["1", "2", "4", "8"]), help="Compare at 1/n of the camera resolution.")
 @click.option("--workers", type=click.IntRange(1, 256), help="Rendering processes (default: the CPUs available).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar.")

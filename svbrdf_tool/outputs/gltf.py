@@ -39,6 +39,7 @@ import numpy as np
 
 from .._version import __version__
 from ..io.images import write_png8, write_png16
+from ..safety import check_output
 from ._atomic import check_suffix, staged
 from .geometry import sample_quad
 from .textures import Q8, Q16, MaterialTextures, encode_textures, srgb_decode
@@ -193,7 +194,8 @@ def write_gltf(svbrdf, path: str | os.PathLike, *, name: str | None = None, sour
     Parameters
     ----------
     svbrdf : SVBRDF  the maps (docs/design.md section 4); validated (:func:`.textures.checked_maps`).
-    path : output file; its folder is created if missing; existing files are replaced.
+    path : output file; its folder is created if missing; existing files are replaced.  Never one
+        that is, contains or lies inside the maps folder ``svbrdf`` was read from (``svbrdf.sources``).
     name : material / node name (default: the file's stem).
     source : the maps folder, named in error messages.
     anisotropy : "auto" (default), "always" or "never": whether the anisotropy is carried
@@ -203,6 +205,7 @@ def write_gltf(svbrdf, path: str | os.PathLike, *, name: str | None = None, sour
     place.  Raises :class:`~svbrdf_tool.errors.InputError` for invalid maps and
     :class:`~svbrdf_tool.errors.OutputError` for a bad or unwritable ``path``.
     """
+    check_output(path, getattr(svbrdf, "sources", ()))  # never over the maps folder it was read from (svbrdf_tool.safety)
     path = check_suffix(path, SUFFIXES)
     glb = path.suffix.lower() == ".glb"
     tex = encode_textures(svbrdf, source, anisotropy)

@@ -37,6 +37,7 @@ import numpy as np
 from .._version import __version__
 from ..errors import OutputError
 from . import materialx as mtlx
+from ..safety import check_output
 from ._atomic import check_suffix, staged
 from .geometry import sample_quad
 from .gltf import write_texture_png
@@ -193,7 +194,8 @@ def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, sourc
     Parameters
     ----------
     svbrdf : SVBRDF  the maps (docs/design.md section 4); validated (:func:`.textures.checked_maps`).
-    path : output file; its folder is created if missing; existing files are replaced.
+    path : output file; its folder is created if missing; existing files are replaced.  Never one
+        that is, contains or lies inside the maps folder ``svbrdf`` was read from (``svbrdf.sources``).
     name : material name (default: the file's stem), recorded in the layer's documentation.
     source : the maps folder, named in error messages.
     anisotropy : "auto" (default), "always" or "never": whether the anisotropy is carried
@@ -205,6 +207,7 @@ def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, sourc
     """
     from pxr import Sdf, Usd, UsdUtils
 
+    check_output(path, getattr(svbrdf, "sources", ()))  # never over the maps folder it was read from (svbrdf_tool.safety)
     path = check_suffix(path, SUFFIXES)
     usdz = path.suffix.lower() == ".usdz"
     tex = encode_textures(svbrdf, source, anisotropy)

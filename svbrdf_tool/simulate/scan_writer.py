@@ -17,7 +17,8 @@ Pipeline of :func:`simulate`:
    patterns file and its sha256, the device (``builtin:NAME`` or a
    ``device.json`` copy), the ground-truth maps in ``gt/``;
 7. everything is written in a hidden temp folder and renamed into place at
-   the end (:func:`svbrdf_tool.outdir.atomic_output_dir`).
+   the end (:func:`svbrdf_tool.outdir.atomic_output_dir`), after the output
+   path was checked against the inputs (:mod:`svbrdf_tool.safety`).
 
 Held-out captures (``holdout=N``): N extra captures under seeded random
 patterns, listed in ``scan.json`` ``meta.holdout`` (not in ``captures``, so
@@ -44,6 +45,7 @@ from ..io.images import write_exr, write_tiff16
 from ..outdir import atomic_output_dir
 from ..patterns import LEVELS, load_patterns, patterns_sha256, quantize
 from ..progress import Progress
+from ..safety import device_inputs, path_input
 from ..schema import validate
 from ..svbrdf import SVBRDF
 from .materials import procedural_material, resolve_material_name
@@ -310,8 +312,11 @@ def simulate(
     Parameters
     ----------
     output_dir : path
-        The scan folder to write (atomically; an earlier scan there is replaced,
-        anything else is refused unless ``overwrite``).
+        The scan folder to write (atomically; an earlier simulated scan there is
+        replaced, anything else is refused unless ``overwrite``; never a captured
+        scan, a model or a device folder, nor a path that is, contains or lies
+        inside the maps folder, the patterns file or the device file:
+        :mod:`svbrdf_tool.safety`).
     material : str, optional
         Built-in procedural material (:func:`.materials.material_names`), generated
         at ``resolution`` with ``seed`` ...
@@ -364,7 +369,9 @@ def simulate(
     P, pat_info = _load_patterns(patterns, dev, n_patterns, seed, notes)  # cheap checks before the material
     if material is not None and maps is None:
         resolve_material_name(material)
-    with atomic_output_dir(output_dir, marker="scan.json", overwrite=overwrite) as tmp:
+    inputs = [*(maps.sources if isinstance(maps, SVBRDF) else [path_input("maps folder", maps)]),
+              path_input("patterns file", patterns), *device_inputs(device)]
+    with atomic_output_dir(output_dir, marker="scan.json", overwrite=overwrite, inputs=inputs) as tmp:
         t0 = time.perf_counter()
         svbrdf, source = _load_material(material, maps, resolution, seed, dev)
         t_material = time.perf_counter() - t0

@@ -122,11 +122,12 @@ def test_a_folder_that_is_not_ours_is_never_deleted(capfd, scans, prod_model, tm
 
 
 def test_output_root_equal_to_the_scans_folder_leaves_the_scans_intact(capfd, scans, prod_model):
-    """``batch scans/* -o scans``: every output path is a scan folder; each scan fails, none is touched."""
-    before = {s.name: tree_digest(s) for s in scans[:2]}
-    code, out, _ = _batch(capfd, prod_model, scans[0].parent, *scans[:2])
-    assert code == 1 and out.strip().splitlines()[-1] == "0 done, 0 skipped, 2 failed"
-    assert {s.name: tree_digest(s) for s in scans[:2]} == before
+    """``batch scans/* -o scans``: every output path is a scan folder; the batch is refused, nothing is touched."""
+    before = tree_digest(scans[0].parent)
+    code, out, err = _batch(capfd, prod_model, scans[0].parent, *scans[:2])
+    assert_one_line(code, err, scans[0], "is the scan folder")
+    assert code == 2 and out == ""
+    assert tree_digest(scans[0].parent) == before  # no batch-summary.json either
 
 
 def test_jobs_2(capfd, scans, prod_model, tmp_path):
