@@ -11,7 +11,8 @@ fails with a one-line error.  An output folder that is, contains or lies inside
 any scan, the model or the patterns file of the batch refuses the whole batch
 before anything is written (:mod:`svbrdf_tool.safety`).
 One failing scan is recorded with its one-line error and the others go on.
-The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json``.
+The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json`` and
+``OUT_ROOT/batch-summary.html``.
 """
 
 from __future__ import annotations
@@ -221,6 +222,9 @@ def batch(
         "items": [asdict(it) for it in result],
     }
     (out_root / SUMMARY_FILE).write_text(json.dumps(summary, indent=1) + "\n")
+    from .outputs.report_html import write_batch_summary_html
+
+    write_batch_summary_html(out_root, result)  # the same rows, with thumbnails and links to each report.html
     return result
 
 

@@ -565,12 +565,14 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True,
     """Run :func:`reconstruct` and write the whole output folder atomically.
 
     Writes ``maps/``, ``previews/``, ``viz/`` (gating pictures), ``material.gltf``
-    (+ textures) and ``material.usda`` when ``materials``, and ``report.json``.
+    (+ textures) and ``material.usda`` when ``materials``, ``report.json`` and the page
+    ``report.html`` (+ ``report/``, :mod:`svbrdf_tool.outputs.report_html`).
     Returns the output folder.  ``out_dir`` must not be, contain or lie inside the
     scan, the model or the patterns file, and ``overwrite`` never replaces a scan,
     model or device folder (:mod:`svbrdf_tool.safety`).
     """
     from .outdir import atomic_output_dir, write_json
+    from .outputs.report_html import write_report_html
     from .viz import write_gating_pictures
 
     collect: dict = {}
@@ -592,6 +594,9 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True,
             t0 = time.perf_counter()
             report["materials"] = write_materials(svbrdf, tmp)
             report["timings_s"]["write_materials"] = round(time.perf_counter() - t0, 4)
+        t0 = time.perf_counter()
+        write_report_html(tmp, report, svbrdf=svbrdf, scan_dir=scan_dir, pending=("report.json",))
+        report["timings_s"]["write_report_html"] = round(time.perf_counter() - t0, 4)
         report["outputs"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) + ["report.json"]
         write_json(tmp / "report.json", report)
     return Path(out_dir)

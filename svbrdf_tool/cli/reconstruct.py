@@ -58,3 +58,4 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
     if "materials" in report:
         click.echo(f"  materials    {', '.join(report['materials'])}")
     click.echo(f"  report.json  inputs, model, timings, statistics, warnings")
+    click.echo(f"report page (open in a browser): {out / 'report.html'}")

@@ -29,6 +29,12 @@ RTOL_LUMITEXEL = 1e-4  # parity target: ONNX Runtime vs torch, relative to each 
 ATOL_GATE = 1e-5  # Pr(a) in [0, 1]
 
 
+def _tiny():
+    """The tiny config without position inputs (these tests feed measurements only; positions: test_graph.py)."""
+    cfg = load_config("tiny")
+    return cfg.with_overrides(arch={**cfg.arch, "use_position": False})
+
+
 def _randomise_statistics(model: CaptureNet, gen: torch.Generator) -> None:
     """Non-trivial BatchNorm statistics/affines and input scale, as a trained network has."""
     with torch.no_grad():
@@ -60,7 +66,7 @@ def _centre_gating(model, gen):
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    cfg = load_config("tiny")
+    cfg = _tiny()
     device = load_device(cfg.device)
     gen = torch.Generator().manual_seed(1234)
     torch.manual_seed(1234)
@@ -134,7 +140,7 @@ def test_card_and_metadata(tiny):
 
 
 def test_ldae_parity(tmp_path):
-    cfg = load_config("tiny")
+    cfg = _tiny()
     device = load_device(cfg.device)
     gen = torch.Generator().manual_seed(5)
     arch = Arch(**{**arch_kwargs(cfg, device.n_leds, device.n_groups), "n_experts": 1})
@@ -157,7 +163,7 @@ def test_trained_tiny_run_exports_through_cli(tmp_path):
     from svbrdf_tool.training.checkpoint import load_trained_model
     from svbrdf_tool.training.trainer import train
 
-    cfg = load_config("tiny")
+    cfg = _tiny()
     cfg = cfg.with_overrides(ae=replace(cfg.ae, steps=20), main=replace(cfg.main, steps=20), val_every=20)
     train(cfg, tmp_path / "run", command="test: tiny 20+20 steps", progress=False)
     res = CliRunner().invoke(cli, ["export-onnx", str(tmp_path / "run"), "-o", str(tmp_path / "pkg")])

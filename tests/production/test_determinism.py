@@ -34,11 +34,13 @@ def _report_without_timings(out_dir):
 
 
 def test_two_runs_give_byte_identical_folders(prod_scan, prod_model, reference_out, tmp_path):
-    """Every file of the output folder (maps, previews, viz, glTF, USD) is identical; report.json up to its timings."""
+    """Every file of the output folder (maps, previews, viz, glTF, USD, the report page's pictures) is identical;
+    report.json up to its timings; report.html shows the timings, so it is left out."""
     out = reconstruct_to_folder(prod_scan, tmp_path / "again", model=prod_model, resolution=REF_RES, workers=1,
                                 progress=False)
     a, b = tree_digest(reference_out), tree_digest(out)
-    a.pop("report.json"), b.pop("report.json")
+    for digest in (a, b):
+        digest.pop("report.json"), digest.pop("report.html")
     assert a == b
     assert _report_without_timings(out) == _report_without_timings(reference_out)
 

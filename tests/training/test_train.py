@@ -64,8 +64,9 @@ def test_trained_model_export_parity(tiny_run):
     assert meta["patterns_sha256"] == patterns_sha256(np.load(tiny_run / "patterns.npy"))
     gen = torch.Generator().manual_seed(5)
     m = torch.rand(300, 8, generator=gen) * 2
-    d_t, s_t, e_t, g_t = (t.numpy() for t in model.predict(m))
-    d_n, s_n, e_n, g_n = numpy_forward(export_weights(model), m.numpy())
+    pos = (torch.rand(300, 3, generator=gen) * 200 - 100) if model.arch.use_position else None
+    d_t, s_t, e_t, g_t = (t.numpy() for t in model.predict(m, pos))
+    d_n, s_n, e_n, g_n = numpy_forward(export_weights(model), m.numpy(), None if pos is None else pos.numpy())
     np.testing.assert_array_equal(e_n, e_t)
     np.testing.assert_allclose(d_n, d_t, rtol=RTOL_FOLD, atol=1e-4)
     np.testing.assert_allclose(s_n, s_t, rtol=RTOL_FOLD, atol=1e-3)
