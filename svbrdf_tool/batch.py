@@ -29,6 +29,7 @@ from pathlib import Path
 
 from ._pools import sigint_blocked, worker_signals
 from .errors import InputError, SvbrdfError
+from .schema import read_json
 
 SUMMARY_FILE = "batch-summary.json"
 
@@ -48,8 +49,8 @@ def is_complete(out_dir: Path) -> bool:
     """True when ``out_dir/report.json`` parses and every output it lists is a file inside ``out_dir``."""
     out_dir = Path(out_dir)
     try:
-        doc = json.loads((out_dir / "report.json").read_text())
-    except (OSError, ValueError):
+        doc = read_json(out_dir / "report.json")
+    except InputError:  # missing, cut short, too deep, ...: redone
         return False
     if not isinstance(doc, dict) or doc.get("format") != "svbrdf-tool/report":
         return False

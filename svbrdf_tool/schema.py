@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import re
 from importlib import resources
 from typing import Any
@@ -139,25 +140,173 @@ def validate(document: Any, schema_name: str, path=None) -> None:
         raise InputError(f"invalid {schema_name} file: {errs[0]}{more}", path)
 
 
-def read_json(path, schema_name: str | None = None, max_bytes: int = 64 << 20) -> Any:
-    """Read a JSON file, refusing files above ``max_bytes`` and malformed JSON."""
+MAX_JSON_BYTES = 64 << 20
+"""Largest JSON file read, checked with ``stat`` before reading (64 MiB).  The largest real one,
+a lightstage-12288 device.json with every LED array inline, is 1.9 MB of text (indented).
+Parsed, text takes up to 24 times its size as Python objects (8 for arrays of floats, 24 for
+``[{}, {}, ...]``), so the worst file that passes needs about 1.5 GB."""
+
+MAX_JSON_DEPTH = 64
+"""Deepest nesting of arrays and objects accepted.  The tool's files nest
+at most 8 levels (the schemas in ``schemas/``; a scan.json 7); Python's json module and the
+validator above recurse once per level, and 100,000 levels end in RecursionError.  Checked
+on the text, without recursion, before parsing."""
+
+MAX_JSON_INT = 2**63 - 1
+"""Largest integer magnitude accepted: no field of the tool's files needs more than 64 bits,
+numpy conversions overflow beyond it, and Python refuses to parse ints of over 4300 digits
+with a ValueError of its own."""
+
+# A JSON string, its closing quote optional: an unterminated one runs to the end of the text, and
+# the match never backtracks (with the quote required, 64 MB of '"\\' took quadratic time).
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"?', re.DOTALL)
+_NOT_A_BRACKET = bytes(b for b in range(256) if b not in b"[]{}")
+_SURROGATE_ESCAPE = re.compile(rb"\\u[dD][89a-fA-F]")
+_SURROGATE = re.compile("[\ud800-\udfff]")
+_OTHER_BOMS = ((b"\x00\x00\xfe\xff", "UTF-32"), (b"\xff\xfe\x00\x00", "UTF-32"), (b"\xfe\xff", "UTF-16"),
+               (b"\xff\xfe", "UTF-16"))
+
+
+class _Refused:
+    """Stands in, while parsing, for a value :func:`read_json` refuses; the walk afterwards names its place."""
+
+    __slots__ = ("problem",)
+
+    def __init__(self, problem: str):
+        self.problem = problem
+
+
+def _bracket_depth(data: bytes) -> int:
+    """Deepest nesting of the brackets in ``data`` (all of them), counted in chunks with numpy, no recursion."""
+    import numpy as np
+
+    brackets = data.translate(None, _NOT_A_BRACKET)
+    deepest, depth, step = 0, 0, 1 << 22
+    for i in range(0, len(brackets), step):
+        a = np.frombuffer(brackets, np.uint8, min(step, len(brackets) - i), i)
+        run = depth + np.cumsum(np.where((a == 0x5B) | (a == 0x7B), 1, -1), dtype=np.int64)
+        deepest, depth = max(deepest, int(run.max())), int(run[-1])
+        if deepest > MAX_JSON_DEPTH:
+            break
+    return deepest
+
+
+def _too_deep(data: bytes) -> bool:
+    """True when JSON text ``data`` nests arrays and objects deeper than :data:`MAX_JSON_DEPTH`."""
+    if _bracket_depth(data) <= MAX_JSON_DEPTH:  # brackets inside strings counted too: 0.5 s for 64 MB
+        return False
+    return _bracket_depth(_JSON_STRING.sub(b"", data)) > MAX_JSON_DEPTH  # strings rarely hold brackets
+
+
+def _show(text: str, n: int = 40) -> str:
+    """``text`` quoted as ASCII (surrogates escaped), cut at ``n`` characters."""
+    return json.dumps(text[:n]) + ("..." if len(text) > n else "")
+
+
+def _loads(text: str):
+    """``(document, True if a _Refused stands in it)``: ``json.loads`` with hooks that mark what is refused."""
+    marks = []
+
+    def refuse(problem):
+        marks.append(problem)
+        return _Refused(problem)
+
+    def obj(pairs):
+        doc = dict(pairs)
+        if len(doc) == len(pairs):
+            return doc
+        seen = set()
+        return refuse(f"duplicate key {_show(next(k for k, _ in pairs if k in seen or seen.add(k)))}")
+
+    def constant(name):
+        return refuse(f"{name} is not a JSON number (non-finite numbers are refused)")
+
+    def number(text):
+        value = float(text)
+        return value if math.isfinite(value) else refuse(f"number {text[:30]} is beyond the 64-bit float range")
+
+    def integer(text):
+        if len(text) <= 20 and abs(value := int(text)) <= MAX_JSON_INT:
+            return value
+        return refuse(f"integer {text[:30]}{'...' if len(text) > 30 else ''} is outside the 64-bit range")
+
+    doc = json.loads(text, object_pairs_hook=obj, parse_constant=constant, parse_float=number, parse_int=integer)
+    return doc, bool(marks)
+
+
+def _first_refused(doc) -> tuple[str, str] | None:
+    """``(JSON path, problem)`` of the first refused value or lone surrogate in ``doc`` (walked without recursion)."""
+    stack = [(doc, "")]
+    while stack:
+        node, where = stack.pop()
+        if isinstance(node, _Refused):
+            return where, node.problem
+        if isinstance(node, str) and _SURROGATE.search(node):
+            return where, f"string {_show(node)} holds a lone UTF-16 surrogate escape"
+        if isinstance(node, dict):
+            for key in node:
+                if _SURROGATE.search(key):
+                    return where, f"key {_show(key)} holds a lone UTF-16 surrogate escape"
+            stack.extend((v, f"{where}.{k}" if where else k) for k, v in reversed(node.items()))
+        elif isinstance(node, list):
+            stack.extend((v, f"{where}[{i}]") for i, v in reversed(list(enumerate(node))))
+    return None
+
+
+def _decode(data: bytes, path) -> str:
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]  # a UTF-8 byte-order mark (Windows editors write one): ignored, as RFC 8259 allows
+    for bom, name in _OTHER_BOMS:
+        if data.startswith(bom):
+            raise InputError(f"{name} text (it starts with a {name} byte-order mark); save it as UTF-8", path)
+    if b"\0" in data:
+        raise InputError(f"holds a NUL byte at offset {data.index(0)}: binary or UTF-16 data, not UTF-8 JSON text",
+                         path)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(f"not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start})", path) from None
+
+
+def read_json(path, schema_name: str | None = None, max_bytes: int = MAX_JSON_BYTES) -> Any:
+    """Read a JSON file the tool takes as input; every problem is an :class:`InputError` naming ``path``.
+
+    The one loader of the tool's input files (scan.json, device.json, card.json,
+    svbrdf.json, a resumed batch's report.json, training run files).  Refused: a
+    path that is not a regular file, more than ``max_bytes`` (checked with ``stat``
+    before reading), text that is not UTF-8 (a UTF-8 byte-order mark is skipped),
+    nesting deeper than :data:`MAX_JSON_DEPTH`, malformed JSON, duplicate keys,
+    ``NaN``/``Infinity``/``-Infinity`` and numbers beyond float64 (``1e400``),
+    integers beyond 64 bits, strings with a lone surrogate escape (``"\\ud800"``),
+    and, with ``schema_name``, anything ``schemas/<schema_name>.schema.json`` refuses.
+    """
     import os
+    import stat
 
     try:
-        size = os.path.getsize(path)
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            what = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+            raise InputError(f"is {what}, expected a JSON file", path)
+        if st.st_size > max_bytes:
+            raise InputError(f"file is {st.st_size} bytes, larger than the {max_bytes} byte limit", path)
+        with open(path, "rb") as f:
+            data = f.read(max_bytes + 1)
     except OSError as e:
         raise InputError(f"cannot read file ({e.strerror or e})", path) from None
-    if size > max_bytes:
-        raise InputError(f"file is {size} bytes, larger than the {max_bytes} byte limit", path)
+    if len(data) > max_bytes:  # grew since the stat
+        raise InputError(f"file is larger than the {max_bytes} byte limit", path)
+    text = _decode(data, path)
+    if _too_deep(data):
+        raise InputError(f"JSON nested deeper than {MAX_JSON_DEPTH} levels", path)
     try:
-        with open(path, "rb") as f:
-            doc = json.loads(f.read().decode("utf-8"))
-    except UnicodeDecodeError:
-        raise InputError("not UTF-8 text", path) from None
+        doc, marked = _loads(text)
     except json.JSONDecodeError as e:
         raise InputError(f"malformed JSON at line {e.lineno} column {e.colno}: {e.msg}", path) from None
-    except OSError as e:
-        raise InputError(f"cannot read file ({e.strerror or e})", path) from None
+    except RecursionError:  # not reached after the depth check; kept so no input can end in it
+        raise InputError(f"JSON nested deeper than {MAX_JSON_DEPTH} levels", path) from None
+    if (marked or _SURROGATE_ESCAPE.search(data)) and (bad := _first_refused(doc)) is not None:
+        raise InputError(f"{bad[0][:120] or '(top level)'}: {bad[1]}", path)
     if schema_name is not None:
         validate(doc, schema_name, path)
     return doc

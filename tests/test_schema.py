@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import functools
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -353,3 +354,61 @@ def test_read_json_errors(tmp_path):
     good = tmp_path / "ok.json"
     good.write_text(json.dumps(SCAN_DOC))
     assert read_json(good, "scan") == SCAN_DOC
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("[" * 100_000 + "]" * 100_000, "nested deeper than 64 levels"),
+    ('{"a":' * 65 + "0" + "}" * 65, "nested deeper than 64 levels"),
+    ('{"a": 1, "a": 2}', '(top level): duplicate key "a"'),
+    ('{"c": [{"b": 2, "b": 3}]}', 'c[0]: duplicate key "b"'),
+    ('{"e": NaN}', "e: NaN is not a JSON number"),
+    ('[1, -Infinity]', "[1]: -Infinity is not a JSON number"),
+    ('{"e": 1e400}', "e: number 1e400 is beyond the 64-bit float range"),
+    ('{"n": 9223372036854775808}', "n: integer 9223372036854775808 is outside the 64-bit range"),
+    ('{"n": ' + "9" * 5000 + "}", "is outside the 64-bit range"),
+    ('{"s": "\\ud800"}', 's: string "\\ud800" holds a lone UTF-16 surrogate escape'),
+    ('{"\\udfff": 1}', "key \"\\udfff\" holds a lone UTF-16 surrogate escape"),
+])
+def test_read_json_refusals(tmp_path, text, fragment):
+    """Each refused by the one loader with an InputError naming the file and the place (never RecursionError,
+    ValueError or a silently changed value)."""
+    f = tmp_path / "x.json"
+    f.write_text(text)
+    with pytest.raises(InputError) as e:
+        read_json(f)
+    assert str(e.value).startswith(f"{f}: ") and fragment in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize("data, fragment", [
+    ('{"a": 1}'.encode("utf-16"), "UTF-16 text (it starts with a UTF-16 byte-order mark)"),
+    ("{}".encode("utf-32"), "UTF-32 text"),
+    ('{"a": 1}'.encode("utf-16-le"), "holds a NUL byte at offset 1"),
+    (b'{"a": "\xed\xa0\x80"}', "not UTF-8 text (byte 0xed at offset 7)"),
+])
+def test_read_json_encodings(tmp_path, data, fragment):
+    f = tmp_path / "x.json"
+    f.write_bytes(data)
+    with pytest.raises(InputError, match=re.escape(fragment)):
+        read_json(f)
+
+
+def test_read_json_accepts(tmp_path):
+    """A UTF-8 byte-order mark, 64 levels, brackets inside strings, surrogate pairs and int64 extremes are fine."""
+    f = tmp_path / "x.json"
+    f.write_bytes(b"\xef\xbb\xbf" + json.dumps({"a": 1}).encode())
+    assert read_json(f) == {"a": 1}
+    f.write_text("[" * 64 + "]" * 64)
+    read_json(f)
+    f.write_text('{"s": "' + "[" * 1000 + '\\"{", "t": "\\ud83d\\ude00", '
+                 '"n": [9223372036854775807, -9223372036854775807, 1e308]}')
+    assert read_json(f)["t"] == "\U0001f600"  # an escaped surrogate pair is one character
+
+
+def test_read_json_refuses_what_is_not_a_regular_file(tmp_path):
+    import os
+
+    os.mkfifo(tmp_path / "fifo.json")  # opening it would wait for a writer forever
+    for path, fragment in ((tmp_path / "fifo.json", "is not a regular file"), (tmp_path, "is a folder"),
+                           ("/dev/zero", "is not a regular file")):
+        with pytest.raises(InputError, match=fragment):
+            read_json(path)

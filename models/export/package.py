@@ -28,6 +28,7 @@ from .._version import __version__
 from ..errors import InputError
 from ..outdir import atomic_output_dir
 from ..patterns import patterns_sha256, quantize
+from ..schema import read_json
 from .graph import OPSET, WeightsError, build_model, check_model, check_weights
 
 SELF_CHECK_RTOL = 1e-4
@@ -266,17 +267,12 @@ def export_run(run_dir, out_dir, name: str | None = None, overwrite: bool = Fals
     card_path = run_dir / "card.json"
     if not card_path.is_file():
         raise InputError("no card.json (has the training run finished?)", run_dir)
-    try:
-        run_card = json.loads(card_path.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read training card ({e})", card_path) from None
+    run_card = read_json(card_path)
     cfg_path = run_dir / "config.json"
-    run_config = None
-    if cfg_path.is_file():
-        try:
-            run_config = json.loads(cfg_path.read_text())
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise InputError(f"cannot read run config ({e})", cfg_path) from None
+    run_config = read_json(cfg_path) if cfg_path.is_file() else None
+    for doc, path in ((run_card, card_path), (run_config, cfg_path)):
+        if doc is not None and not isinstance(doc, dict):
+            raise InputError(f"must hold a JSON object, got {type(doc).__name__}", path)
     model, model_meta = load_trained_model(run_dir)
     weights = export_weights(model)
     own = model.patterns.numpy()
