@@ -34,7 +34,7 @@ import numpy as np
 
 from ..device import Device, load_device
 from ..errors import InputError, MismatchError
-from ..io.images import MAX_PIXELS, image_spec
+from ..io.images import image_spec
 from ..patterns import load_patterns, patterns_sha256
 from ..schema import read_json, validate
 
@@ -269,11 +269,6 @@ def read_frame_header(path: Path, exposure_s: float, file: str, where: str, mani
         raise InputError(f"{e.problem} ({where})", path) from None
     except Exception as e:  # OpenImageIO raising instead of returning None
         raise InputError(f"cannot open image ({type(e).__name__}: {e}) ({where})", path) from None
-    if width < 1 or height < 1 or width * height * max(channels, 1) > MAX_PIXELS:
-        raise InputError(
-            f"image header says {width}x{height}x{channels}, above the limit of {MAX_PIXELS} values; refused before reading",
-            path,
-        )
     if channels not in CHANNELS_OK:
         raise InputError(f"frame has {channels} channel(s); expected 3 (RGB) or 4 (RGBA)", path)
     if fmt not in INTEGER_FORMATS and fmt not in FLOAT_FORMATS:

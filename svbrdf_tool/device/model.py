@@ -293,6 +293,8 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
         npz_path = _inside(base_dir, leds["arrays"], "leds.arrays", path)
         if leds.get("count", 0) > MAX_LEDS:
             raise InputError(f"leds.count {leds['count']} exceeds the limit of {MAX_LEDS}", path)
+        if not npz_path.is_file():  # missing, a folder, or a FIFO np.load would wait on forever
+            raise InputError("LED arrays file not found or not a regular file (leds.arrays)", npz_path)
         try:
             npz = np.load(npz_path, allow_pickle=False)
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:

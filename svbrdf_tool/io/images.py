@@ -15,7 +15,11 @@ import numpy as np
 
 from ..errors import InputError, OutputError
 
-MAX_PIXELS = 1 << 28  # refuse images above 268 M pixels before reading them
+MAX_PIXELS = 1 << 28
+"""Most values (width x height x channels) of an image read: 2^28 float32 values are 1 GiB, an
+RGB frame of about 9,460 x 9,460; headers claiming more are refused before any pixel is allocated."""
+MAX_CHANNELS = 16
+"""Most channels of an image read: the tool reads RGB(A) frames and maps, single-channel masks."""
 
 
 def _oiio():
@@ -24,13 +28,44 @@ def _oiio():
     return oiio
 
 
-def image_spec(path) -> tuple[int, int, int, str]:
-    """``(width, height, channels, format)`` of an image without reading the pixels."""
+def _open(path):
+    """An open ``ImageInput`` of the regular file ``path`` whose header passed :func:`_check_spec`."""
     oiio = _oiio()
-    inp = oiio.ImageInput.open(os.fspath(path))
+    path = os.fspath(path)
+    if not os.path.isfile(path):  # also keeps FIFOs and devices away from the readers
+        raise InputError("file not found" if not os.path.exists(path) else "not a regular file", path)
+    try:
+        inp = oiio.ImageInput.open(path)
+    except Exception as e:  # OpenImageIO raising instead of returning None
+        raise InputError(f"cannot open image ({type(e).__name__}: {e})", path) from None
     if inp is None:
-        msg = oiio.geterror() or "unreadable image"
-        raise InputError(f"cannot open image ({msg.strip().splitlines()[0] if msg.strip() else 'unreadable'})", path)
+        msg = (oiio.geterror() or "").strip()
+        raise InputError(f"cannot open image ({msg.splitlines()[0] if msg else 'unreadable or corrupt'})", path)
+    try:
+        _check_spec(inp.spec(), path)
+    except BaseException:
+        inp.close()
+        raise
+    return inp
+
+
+def _check_spec(spec, path) -> None:
+    """Refuse a header with no pixels, absurd sizes or channel counts, or a 3-D (volume) image."""
+    w, h, c, depth = spec.width, spec.height, spec.nchannels, spec.depth
+    if w < 1 or h < 1:
+        raise InputError(f"image header says {w}x{h}: width and height must be at least 1", path)
+    if not 1 <= c <= MAX_CHANNELS:
+        raise InputError(f"image header says {c} channels; expected 1 to {MAX_CHANNELS}", path)
+    if depth != 1:
+        raise InputError(f"image header says depth {depth}: a volume image, expected a flat 2-D one", path)
+    if w * h * c > MAX_PIXELS:
+        raise InputError(f"image header says {w}x{h}x{c}, above the limit of {MAX_PIXELS} values; refused before "
+                         "reading", path)
+
+
+def image_spec(path) -> tuple[int, int, int, str]:
+    """``(width, height, channels, format)`` of an image without reading the pixels (header checked)."""
+    inp = _open(path)
     try:
         spec = inp.spec()
         return spec.width, spec.height, spec.nchannels, str(spec.format)
@@ -45,26 +80,25 @@ def read_image(path, channels: int | None = None, dtype: str = "float") -> np.nd
     returned normalised to [0, 1] for ``dtype="float"``.  With ``channels=3`` a
     one-channel image is broadcast to RGB and an alpha channel dropped.
     """
-    oiio = _oiio()
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise InputError("file not found", path)
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        msg = (oiio.geterror() or "").strip()
-        raise InputError(f"cannot open image ({msg.splitlines()[0] if msg else 'unreadable or corrupt'})", path)
+    inp = _open(path)
     try:
         spec = inp.spec()
-        if spec.width * spec.height * spec.nchannels > MAX_PIXELS:
-            raise InputError(f"image of {spec.width}x{spec.height}x{spec.nchannels} is too large", path)
         names = list(spec.channelnames)
-        data = inp.read_image(0, 0, 0, spec.nchannels, "uint16" if dtype == "uint16" else "float")
+        try:
+            data = inp.read_image(0, 0, 0, spec.nchannels, "uint16" if dtype == "uint16" else "float")
+        except Exception as e:  # OpenImageIO raising instead of returning None
+            raise InputError(f"cannot read pixels ({type(e).__name__}: {e})", path) from None
         if data is None:
             msg = (inp.geterror() or "").strip()
             raise InputError(f"cannot read pixels ({msg.splitlines()[0] if msg else 'truncated or corrupt'})", path)
     finally:
         inp.close()
-    data = np.asarray(data).reshape(spec.height, spec.width, spec.nchannels)
+    data = np.asarray(data)
+    if data.size != spec.height * spec.width * spec.nchannels:
+        raise InputError(f"cannot read pixels (got {data.size} values for a {spec.width}x{spec.height}x"
+                         f"{spec.nchannels} header)", path)
+    data = data.reshape(spec.height, spec.width, spec.nchannels)
     if channels is None:
         return data
     wanted = ["R", "G", "B", "A"][:channels] if channels > 1 else ["Y"]
