@@ -241,6 +241,10 @@ def training_provenance(run_card: dict, run_config: dict | None) -> dict:
     for k in ("pattern_source", "loss_mode", "config_description"):
         if k in run_card:
             out[k] = run_card[k]
+    ae_phase = (run_card.get("phases") or {}).get("ae") or {}
+    if ae_phase.get("reused_from"):  # the AE was trained by another command (train --phase ae)
+        out["ae_command"] = str(ae_phase.get("command") or "")
+        out["ae_run"] = str(ae_phase["reused_from"])
     if "gating" in run_card:
         out["gating"] = run_card["gating"]
     if "val_seed" in val:
