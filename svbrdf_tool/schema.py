@@ -291,7 +291,10 @@ def read_json(path, schema_name: str | None = None, max_bytes: int = MAX_JSON_BY
         if st.st_size > max_bytes:
             raise InputError(f"file is {st.st_size} bytes, larger than the {max_bytes} byte limit", path)
         with open(path, "rb") as f:
-            data = f.read(max_bytes + 1)
+            # read what the stat promised (+1 to see growth): a small file must not cost a max_bytes buffer
+            data = f.read(min(st.st_size, max_bytes) + 1)
+            if len(data) > st.st_size:  # grew since the stat: read on up to the limit
+                data += f.read(max_bytes + 1 - len(data))
     except OSError as e:
         raise InputError(f"cannot read file ({e.strerror or e})", path) from None
     if len(data) > max_bytes:  # grew since the stat
