@@ -26,14 +26,23 @@ import click
               help="ae: train only the latent autoencoder (reuse it later with --ae-from).")
 @click.option("--ae-from", type=click.Path(file_okay=False, exists=True), default=None,
               help="Reuse the finished AE of this run directory (same device, data, AE phase and widths).")
+@click.option("--init-from", type=click.Path(file_okay=False, exists=True), default=None,
+              help="Warm start from the finished network of this run (with --phase ae its AE, else its main "
+                   "network: patterns, gating, decoders), with a fresh schedule; the distillation-only steps "
+                   "are skipped.")
+@click.option("--freeze-encoder", is_flag=True,
+              help="With --phase ae and --init-from: train only the latent transform, keeping the latent space, "
+                   "so a network distilled against that AE can take the new transform (--init-from it).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def command(config, out_dir, torch_device, resume, max_minutes, seed, threads, phases, ae_from, quiet):
+def command(config, out_dir, torch_device, resume, max_minutes, seed, threads, phases, ae_from, init_from,
+            freeze_encoder, quiet):
     """Train a network for a device and write a run directory (see docs/training.md)."""
     from ..errors import OutputError
     from ..safety import check_not_protected, check_output, format_of
 
     # --out is written into: never the --ae-from run or the config file, nor a scan, model or device folder
-    check_output(out_dir, [("AE run (--ae-from)", ae_from), ("config file", config if os.path.isfile(config) else None)])
+    check_output(out_dir, [("AE run (--ae-from)", ae_from), ("run (--init-from)", init_from),
+                           ("config file", config if os.path.isfile(config) else None)])
     if os.path.lexists(out_dir) and not os.path.isdir(out_dir):
         raise OutputError("exists and is not a folder; the run directory must be a folder", out_dir)
     if os.path.isdir(out_dir):
@@ -52,6 +61,8 @@ def command(config, out_dir, torch_device, resume, max_minutes, seed, threads, p
         cfg = cfg.with_overrides(threads=threads)
     if phases == "ae" and ae_from is not None:
         raise click.UsageError("--phase ae trains an AE: it cannot take --ae-from")
+    if freeze_encoder and (phases != "ae" or init_from is None):
+        raise click.UsageError("--freeze-encoder continues a trained AE: it needs --phase ae and --init-from")
     parts = ["svbrdf-tool", "train", "--config", config, "--out", out_dir, "--device", torch_device]
     parts += ["--resume"] if resume else []
     parts += ["--max-minutes", f"{max_minutes:g}"] if max_minutes is not None else []
@@ -59,9 +70,12 @@ def command(config, out_dir, torch_device, resume, max_minutes, seed, threads, p
     parts += ["--threads", str(threads)] if threads is not None else []
     parts += ["--phase", phases] if phases != "all" else []
     parts += ["--ae-from", ae_from] if ae_from is not None else []
+    parts += ["--init-from", init_from] if init_from is not None else []
+    parts += ["--freeze-encoder"] if freeze_encoder else []
     cmd = " ".join(shlex.quote(str(a)) for a in parts)
     card = train(cfg, out_dir, torch_device=torch_device, resume=resume, max_minutes=max_minutes, command=cmd,
-                 progress=not quiet, ae_from=ae_from, phases=phases)
+                 progress=not quiet, ae_from=ae_from, phases=phases, init_from=init_from,
+                 freeze_encoder=freeze_encoder)
     if phases == "ae":
         v = card["phases"]["ae"]["validation"]
         click.echo(f"wrote {out_dir}: {card['phases']['ae']['steps']} AE steps, validation loss {v['val_loss']:.4g}")

@@ -263,11 +263,30 @@ class LatentAutoencoder(nn.Module):
         super().__init__()
         self.arch = arch
         self.from_parameters = arch.encoder_input == "parameters"
+        self.encoder_frozen = False
         n_in = N_PARAMETER_FEATURES if self.from_parameters else arch.n_leds
         self.input_norm = nn.BatchNorm1d(n_in, eps=BN_EPS, momentum=BN_MOMENTUM, affine=False)
         self.encoder = MLP((n_in, *arch.encoder_hidden, arch.latent_dim), arch.leaky_slope, arch.ae_dropout)
         self.latent_transform = MLP((arch.latent_dim, *arch.latent_hidden, arch.n_groups + arch.n_leds),
                                     arch.leaky_slope, arch.ae_dropout)
+
+    def freeze_encoder(self) -> None:
+        """Freeze the encoder half (and its input normalisation) so only the latent transform trains.
+
+        The latent space then stays the one a main network was distilled against, so a better
+        latent transform can replace the old one under an already trained network.
+        """
+        self.encoder_frozen = True
+        for p in [*self.input_norm.parameters(), *self.encoder.parameters()]:
+            p.requires_grad_(False)
+        self.train(self.training)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.encoder_frozen:  # frozen: eval statistics, no running-stat updates
+            self.input_norm.eval()
+            self.encoder.eval()
+        return self
 
     def encode(self, inputs):
         """Latent (N, D) of the full lumitexels (N, L), or of :func:`parameter_features` (N, 13)

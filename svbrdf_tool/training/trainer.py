@@ -243,7 +243,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, out_dir, torch_device: str = "cpu", resume: bool = False,
                  max_minutes: float | None = None, command: str | None = None, progress: bool = True,
                  sampler: Sampler | None = None, val: ValidationSet | None = None, ae_state: dict | None = None,
-                 log=None, ae_from=None, phases: str = "all"):
+                 log=None, ae_from=None, phases: str = "all", init_from=None, freeze_encoder: bool = False):
         self.cfg = cfg
         self.out = Path(out_dir)
         self.torch_device = torch_device
@@ -260,6 +260,11 @@ class Trainer:
         if phases not in ("all", "ae"):
             raise ValueError(f"phases must be 'all' or 'ae', got {phases!r}")
         self.phases = phases
+        # warm start: the finished network of another run (phase ae: its AE; else its main network)
+        self.init_from = None if init_from is None else Path(init_from)
+        self.freeze_encoder = bool(freeze_encoder)
+        if self.freeze_encoder and (phases != "ae" or self.init_from is None):
+            raise ValueError("freeze_encoder continues a trained AE: it needs phases='ae' and init_from")
         self.on_step = None  # optional callback(phase, step) after every optimiser step (tests, monitoring)
 
     # -- budget ----------------------------------------------------------------
@@ -303,6 +308,8 @@ class Trainer:
         self.losses = CsvLog(self.out / "losses.csv", LOSS_FIELDS)
         self.vlog = CsvLog(self.out / "validation.csv", VAL_FIELDS)
         self.arch = Arch(**arch_kwargs(cfg, self.device.n_leds, self.device.n_groups))
+        if self.init_from is not None:  # refuse an unusable warm start before any training
+            self._finished_payload(self.init_from, "ae" if self.phases == "ae" else "main", "--init-from")
 
     # -- phases ----------------------------------------------------------------
 
@@ -402,7 +409,18 @@ class Trainer:
             ae.eval()
             return ae, {"steps": 0, "reused": True}
         gen = torch.Generator(device=self.torch_device).manual_seed(cfg.seed * 1000 + 1)
-        opt = _adam(ae.parameters(), cfg.ae, self.torch_device)
+        init_info = {}
+        if self.init_from is not None and self.phases == "ae":  # (phase "all": init_from is the main network's)
+            payload, meta, doc = self._finished_payload(self.init_from, "ae", "--init-from")
+            ae.load_state_dict(payload["model"])
+            init_info = {"init_from": str(self.init_from), "init_steps": int(payload["step"]),
+                         "init_command": doc.get("command"), "encoder_frozen": self.freeze_encoder}
+            self.log(f"ae: starting from the finished AE of {self.init_from} ({payload['step']} steps)"
+                     + ("; encoder frozen" if self.freeze_encoder else ""))
+        if self.freeze_encoder:
+            ae.freeze_encoder()
+        params = ae.latent_transform.parameters() if self.freeze_encoder else ae.parameters()
+        opt = _adam(params, cfg.ae, self.torch_device)
         start_step, start_wall = 0, 0.0
         got = self._resume_point("ae")
         if got is not None:
@@ -416,7 +434,7 @@ class Trainer:
                 self.log(f"ae: finished earlier ({start_step} steps), reusing it")
                 return ae, {"steps": start_step, "wall_s": start_wall, "stopped_by": meta.get("stopped_by"),
                             "validation": meta.get("validation"), "batch": cfg.ae.batch,
-                            "samples": start_step * cfg.ae.batch}
+                            "samples": start_step * cfg.ae.batch, **init_info}
             self.log(f"ae: resuming at step {start_step}")
         else:
             self.losses.truncate(lambda r: False)
@@ -439,33 +457,14 @@ class Trainer:
         info = self._loop("ae", ae, opt, gen, step_fn, lambda: validate_ae(ae, self.val, cfg), start_step,
                           start_wall, cfg.ae.steps, lambda: {})
         ae.eval()
-        return ae, info
+        return ae, {**info, **init_info}
 
     AE_KEYS = ("latent_dim", "encoder_hidden", "latent_hidden", "leaky_slope", "ae_dropout", "encoder_input")
 
     def _reuse_ae(self, ae):
         """Load the finished AE of the run ``ae_from`` (its device, data, AE phase and AE widths must match)."""
-        import json
-
         src = self.ae_from
-        ckpt = src / "checkpoints" / "ae.pt"
-        if not ckpt.is_file() or not (src / "config.json").is_file():
-            raise InputError("--ae-from: no AE checkpoint here (checkpoints/ae.pt, config.json)", src)
-        try:
-            doc = json.loads((src / "config.json").read_text())
-            other = doc["config"]
-        except (OSError, ValueError, KeyError) as e:
-            raise InputError(f"--ae-from: cannot read config.json ({e})", src) from None
-        mine = self.cfg.to_json()
-        a_mine, a_other = self.arch.to_json(), Arch(**arch_kwargs(_cfg_of(other, src), self.device.n_leds,
-                                                                   self.device.n_groups)).to_json()
-        diff = [k for k in ("device", "ae", "data") if mine.get(k) != other.get(k)]
-        diff += [f"arch.{k}" for k in self.AE_KEYS if a_mine[k] != a_other[k]]
-        if diff:
-            raise InputError(f"--ae-from: that run's {', '.join(diff)} differ from this config's", src)
-        payload, meta = load_checkpoint(ckpt, self.torch_device)
-        if not meta.get("done"):
-            raise InputError("--ae-from: that run's AE phase has not finished", src)
+        payload, meta, doc = self._finished_payload(src, "ae", "--ae-from", same=("device", "ae", "data"))
         ae.load_state_dict(payload["model"])
         ae.eval()
         self.log(f"ae: reusing the finished AE of {src} ({payload['step']} steps)")
@@ -473,6 +472,36 @@ class Trainer:
                     "stopped_by": meta.get("stopped_by"), "validation": meta.get("validation"),
                     "batch": self.cfg.ae.batch, "samples": int(payload["step"]) * self.cfg.ae.batch,
                     "reused_from": str(src), "command": doc.get("command")}
+
+    MAIN_KEYS = ("n_patterns", "n_experts", "decoder_hidden", "gating_hidden", "use_position")
+
+    def _finished_payload(self, src: Path, phase: str, flag: str, same=("device",)):
+        """``(payload, meta, config doc)`` of run ``src``'s finished ``phase`` checkpoint, checked to fit.
+
+        ``same`` lists the config sections that must equal this config's; the AE widths (and for
+        the main phase the network's shape) must match in any case.  One clear line otherwise.
+        """
+        import json
+
+        ckpt = src / "checkpoints" / f"{phase}.pt"
+        if not ckpt.is_file() or not (src / "config.json").is_file():
+            raise InputError(f"{flag}: no {phase} checkpoint here (checkpoints/{phase}.pt, config.json)", src)
+        try:
+            doc = json.loads((src / "config.json").read_text())
+            other = doc["config"]
+            a_other = Arch(**arch_kwargs(_cfg_of(other, src), self.device.n_leds, self.device.n_groups)).to_json()
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InputError(f"{flag}: cannot read config.json ({e})", src) from None
+        mine, a_mine = self.cfg.to_json(), self.arch.to_json()
+        keys = self.AE_KEYS + (self.MAIN_KEYS if phase == "main" else ())
+        diff = [k for k in same if mine.get(k) != other.get(k)]
+        diff += [f"arch.{k}" for k in keys if a_mine.get(k) != a_other.get(k)]
+        if diff:
+            raise InputError(f"{flag}: that run's {', '.join(diff)} differ from this config's", src)
+        payload, meta = load_checkpoint(ckpt, self.torch_device)
+        if not meta.get("done"):
+            raise InputError(f"{flag}: that run's {phase} phase has not finished", src)
+        return payload, meta, doc
 
     def _sparse(self, gen):
         """``batch -> output_columns(...)`` for sparse-output steps, or ``batch -> None`` (dense)."""
@@ -518,6 +547,11 @@ class Trainer:
             _set_rng_state(payload["rng"], gen)
             start_step, start_wall = int(payload["step"]), float(meta.get("wall_s", 0.0))
             self.log(f"main: resuming at step {start_step}" + (" (finished)" if meta.get("done") else ""))
+        elif self.init_from is not None:  # warm start: its patterns, gating, decoders and input scale
+            init, _, doc = self._finished_payload(self.init_from, "main", "--init-from")
+            model.load_state_dict(init["model"])
+            model.set_latent_transform(ae)  # this run's (possibly newer) latent transform
+            self.log(f"main: starting from the finished network of {self.init_from} ({init['step']} steps)")
         else:
             with torch.no_grad():  # in_scale from a calibration batch with the initial patterns
                 b = self.sampler.batch(max(cfg.main.batch, 256), gen)
@@ -542,7 +576,7 @@ class Trainer:
             if distil:
                 with torch.no_grad():
                     z_target = ae.encode(self._ae_inputs(ae, b))
-            eq3 = self.current_step >= cfg.loss.distill_steps
+            eq3 = self.current_step >= cfg.loss.distill_steps or self.init_from is not None
             return moe_loss(model, x, b.diffuse, b.specular, cfg.loss, sparse(b) if eq3 else None, z_target, z_scale,
                             eq3=eq3)
 
@@ -550,7 +584,19 @@ class Trainer:
                           lambda: validate_main(model, self.val, cfg), start_step, start_wall, cfg.main.steps,
                           lambda: {})
         model.eval()
+        if self.init_from is not None:
+            info["init_from"] = str(self.init_from)
+            info["init_command"] = self._run_command(self.init_from)
         return model, info
+
+    @staticmethod
+    def _run_command(src: Path):
+        import json
+
+        try:
+            return json.loads((src / "config.json").read_text()).get("command")
+        except (OSError, ValueError, AttributeError):
+            return None
 
     # -- outputs ---------------------------------------------------------------
 

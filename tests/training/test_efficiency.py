@@ -122,3 +122,37 @@ def test_new_loss_keys_are_checked():
     d["main"]["schedule"] = "linear"
     with pytest.raises(InputError, match="schedule"):
         config_from_dict(d)
+
+
+def _state(run, phase):
+    return torch.load(run / "checkpoints" / f"{phase}.pt", weights_only=False)["model"]
+
+
+def test_warm_start_keeps_the_latent_space_and_the_network(tmp_path):
+    """--init-from --freeze-encoder trains only the latent transform; --init-from on the main phase
+    starts from the earlier network (not from scratch) under the new transform."""
+    first, ae2, second = tmp_path / "first", tmp_path / "ae2", tmp_path / "second"
+    cli.main(["train", "--config", "tiny", "--out", str(first), "--quiet"], standalone_mode=False)
+    cli.main(["train", "--config", "tiny", "--out", str(ae2), "--phase", "ae", "--init-from", str(first),
+              "--freeze-encoder", "--quiet"], standalone_mode=False)
+    a, b = _state(first, "ae"), _state(ae2, "ae")
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("latent_transform."))
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("latent_transform."))
+    cli.main(["train", "--config", "tiny", "--out", str(second), "--ae-from", str(ae2), "--init-from", str(first),
+              "--quiet"], standalone_mode=False)
+    card = __import__("json").loads((second / "card.json").read_text())
+    assert card["phases"]["main"]["init_from"] == str(first)
+    assert "--freeze-encoder" in card["phases"]["ae"]["command"]
+    first_card = __import__("json").loads((first / "card.json").read_text())
+    # same validation set: the warm start continues from the first network, so it is no worse
+    assert card["validation"]["main"]["val_loss"] <= first_card["validation"]["main"]["val_loss"] * 1.05
+    m = _state(second, "main")
+    assert all(torch.equal(m[k], b[k]) for k in m if k.startswith("latent_transform."))
+
+
+def test_freeze_encoder_needs_an_ae_to_continue(tmp_path):
+    with pytest.raises(Exception, match="--freeze-encoder"):
+        cli.main(["train", "--config", "tiny", "--out", str(tmp_path / "x"), "--phase", "ae", "--freeze-encoder",
+                  "--quiet"], standalone_mode=False)
+    with pytest.raises(InputError, match="--init-from: no main checkpoint"):
+        Trainer(load_config("tiny"), tmp_path / "y", progress=False, init_from=tmp_path, log=lambda m: None).run()
