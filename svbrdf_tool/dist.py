@@ -69,14 +69,14 @@ def init_ray(address: str | None = None):
 def _actor_class(ray):
     @ray.remote
     class ChunkActor:
-        def __init__(self, model_dir, device, patterns, n_experts, threads, sparse=True):
+        def __init__(self, model_dir, device, patterns, n_experts, threads, sparse=True, refine=False):
             from .inference import load_model
             from .physics import Rig
             from .reconstruct import ChunkProcessor
 
             net = load_model(model_dir, threads=threads)
             self.proc = ChunkProcessor(net, Rig.from_device(device), patterns, n_experts, workers=1,
-                                       led_intensity_rgb=device.led_intensity, sparse=sparse)
+                                       led_intensity_rgb=device.led_intensity, sparse=sparse, refine=refine)
 
         def process(self, gray, positions_mm, rgb):
             return self.proc(gray, positions_mm, rgb)
@@ -89,7 +89,8 @@ def _one_line(e: BaseException) -> str:
     return text[-1].strip() if text else type(e).__name__
 
 
-def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, actors=None, threads=1, sparse=True):
+def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, actors=None, threads=1, sparse=True,
+               refine=False):
     """Process ``chunks`` (an iterable of ``(gray, positions_mm, rgb)``) on Ray actors; yields results in order.
 
     ``model_dir`` is sent as an absolute path: on a cluster it must name the same
@@ -97,7 +98,7 @@ def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, act
     :class:`SvbrdfError` for bad input) is re-raised here as itself, not wrapped in
     Ray's remote traceback; an actor that dies (its node lost, killed for memory, a
     model that does not load there) is an :class:`SvbrdfError` naming the Ray error
-    in one line.  ``sparse`` as for :class:`~svbrdf_tool.reconstruct.ChunkProcessor`.
+    in one line.  ``sparse`` and ``refine`` as for :class:`~svbrdf_tool.reconstruct.ChunkProcessor`.
     """
     ray = init_ray(address)
     from ray.exceptions import RayActorError, RayTaskError
@@ -110,7 +111,7 @@ def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, act
     opts = {"num_cpus": threads}
     if gpus:
         opts["num_gpus"] = max(gpus / n, 0.01)
-    pool = [Actor.options(**opts).remote(str(model_dir), device, np.asarray(patterns), n_experts, threads, sparse)
+    pool = [Actor.options(**opts).remote(str(model_dir), device, np.asarray(patterns), n_experts, threads, sparse, refine)
             for _ in range(n)]
     from ray.util import ActorPool
 

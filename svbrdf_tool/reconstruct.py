@@ -53,6 +53,8 @@ class ReconstructConfig:
     """ONNX Runtime intra-op threads."""
     sparse: bool = True
     """Decode the specular lumitexel only on the LEDs a restricted fit reads (:mod:`.inference.sparse`)."""
+    refine: bool = False
+    """Refine each texel against its own measurements after the lumitexel fit (:mod:`.fitting.refine`)."""
     pipelined: bool = True
     """One chunk's fit overlaps the next chunk's inference (local executor, ``workers > 1``;
     :meth:`ChunkProcessor.pipelined`).  The report's ``inference`` and ``fitting`` timings are
@@ -157,10 +159,11 @@ class ChunkProcessor:
     """
 
     def __init__(self, net, rig, patterns, n_experts: int, workers: int = 1, led_intensity_rgb=None,
-                 sparse: bool = True):
+                 sparse: bool = True, refine: bool = False):
         from .inference.sparse import plan_for, sparse_supported
 
         self.net, self.rig, self.patterns = net, rig, np.asarray(patterns, np.float32)
+        self.refine = bool(refine)
         self.n_experts, self.workers = int(n_experts), int(workers)
         self.led_intensity_rgb = None if led_intensity_rgb is None else np.asarray(led_intensity_rgb, np.float32)
         self.plan = None
@@ -301,6 +304,7 @@ class ChunkProcessor:
     def fit_stage(self, inferred: dict, positions_mm, rgb) -> dict:
         """GGX fit of one chunk decoded by :meth:`infer_stage`: the result dict of :meth:`__call__`."""
         from .fitting import FitConfig, fit_lumitexels
+        from .fitting.refine import RefineConfig
 
         out, sample, sparse_stats = inferred["out"], inferred["sample"], inferred["sparse"]
         t1 = time.perf_counter()
@@ -316,7 +320,8 @@ class ChunkProcessor:
             rows = order[bounds[k]:bounds[k + 1]]
             if rows.size:
                 lum_sum[k] = out["specular"][rows].sum(axis=0, dtype=np.float64)
-        config = None if self.plan is None else FitConfig(candidates="coarse-window")  # the LEDs decoded
+        config = FitConfig(candidates="coarse-window" if self.plan is not None else "all",  # the LEDs decoded
+                           refine=RefineConfig() if self.refine else None)
         fit = fit_lumitexels(self.rig, positions_mm, out["diffuse"], out["specular"], rgb, self.patterns,
                              workers=self.workers, led_intensity_rgb=self.led_intensity_rgb, config=config)
         t2 = time.perf_counter()
@@ -330,6 +335,8 @@ class ChunkProcessor:
             "rho_d": fit.rho_d_rgb, "rho_s": fit.rho_s_rgb,
             "expert": e.astype(np.int32), "gate": out["gate"],
             "cost": np.zeros(len(positions_mm), np.float32) if cost is None else cost,
+            "residual": np.stack([fit.residual_before, fit.residual_after], -1).astype(np.float32),
+            "refined": int(np.count_nonzero(fit.refined)),
             "counts": counts, "lum_sum": lum_sum, "lum_counts": lum_counts,
             "sparse": sparse_stats,
             "timings": {"inference": inferred["seconds"], "fitting": t2 - t1},
@@ -348,6 +355,7 @@ def reconstruct(
     progress: bool = True,
     executor: str = "local",
     address: str | None = None,
+    refine: bool = False,
     _collect: dict | None = None,
 ) -> SVBRDF:
     """Reconstruct the SVBRDF of a scan folder.
@@ -378,6 +386,12 @@ def reconstruct(
     executor : "local" or "ray"
         ``ray`` processes the chunks on Ray actors (:mod:`svbrdf_tool.dist`),
         connecting to ``address`` or starting a local instance.
+    refine : bool
+        After the lumitexel fit, refine normal, tangent, roughness and RGB albedos of each
+        texel against its own measurements (:mod:`svbrdf_tool.fitting.refine`, docs/fitting.md:
+        more accurate maps where the network's lumitexels are off, at the cost stated there).
+        Either way ``maps/residual.exr`` holds the relative measurement residual before (R)
+        and after (G) it.
 
     Returns
     -------
@@ -393,7 +407,8 @@ def reconstruct(
     if chunk < 1 or workers < 1 or threads < 1:
         raise InputError("chunk, workers and threads must be >= 1")
     cfg = ReconstructConfig(resolution=int(resolution), chunk=aligned_chunk(chunk), workers=int(workers),
-                            threads=int(threads), sparse=bool(sparse), pipelined=executor == "local" and workers > 1)
+                            threads=int(threads), sparse=bool(sparse), refine=bool(refine),
+                            pipelined=executor == "local" and workers > 1)
     timer = Timer()
     t_all = time.perf_counter()
 
@@ -433,6 +448,8 @@ def reconstruct(
     expert = np.zeros(R * R, np.int32)
     gate = np.zeros(R * R, np.float32)
     cost = np.zeros(R * R, np.float32)
+    residual = np.zeros((R * R, 2), np.float32)
+    refined = 0
     lum_sum = np.zeros((n_experts, device.n_leds), np.float64)
     counts = np.zeros(n_experts, np.int64)
     lum_counts = np.zeros(n_experts, np.int64)
@@ -446,14 +463,14 @@ def reconstruct(
     slices = [slice(s, min(s + cfg.chunk, n_valid)) for s in range(0, n_valid, cfg.chunk)]
     if executor == "local":
         processor = ChunkProcessor(net, rig, patterns_arr, n_experts, workers=cfg.workers,
-                                   led_intensity_rgb=device.led_intensity, sparse=cfg.sparse)
+                                   led_intensity_rgb=device.led_intensity, sparse=cfg.sparse, refine=cfg.refine)
         results = processor.pipelined((gray[sl], positions[sl], rgb[sl]) for sl in slices)
     elif executor == "ray":
         from .dist import run_chunks
 
         chunks = ((gray[sl], positions[sl], rgb[sl]) for sl in slices)
         results = run_chunks(model_dir, device, patterns_arr, n_experts, chunks, address=address, threads=1,
-                             sparse=cfg.sparse)
+                             sparse=cfg.sparse, refine=cfg.refine)
     else:
         raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
     with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar, contextlib.closing(results):
@@ -469,6 +486,8 @@ def reconstruct(
             expert[idx] = res["expert"]
             gate[idx] = res["gate"]
             cost[idx] = res["cost"]
+            residual[idx] = res["residual"]
+            refined += res["refined"]
             counts += res["counts"]
             lum_sum += res["lum_sum"]
             lum_counts += res["lum_counts"]
@@ -489,6 +508,7 @@ def reconstruct(
         expert=expert.reshape(R, R),
         gate=gate.reshape(R, R),
         sample_size_mm=np.asarray(device.sample_size_mm, float),
+        residual=residual.reshape(R, R, 2),
         sources=tuple(reconstruction_inputs(scan_dir, model_dir, patterns)),
     )
     timer.add("total", time.perf_counter() - t_all)
@@ -518,6 +538,7 @@ def reconstruct(
             "fit_cost_median": float(np.median(cost[valid])),
             "fit_status": _status_summary(status_counts),
             "normals_clamped": int(normals_clamped),
+            "measurement_residual": _residual_summary(residual[valid], refined, cfg.refine),
             "sparse_inference": None if not sparse_stats["blocks"] else {
                 "mean_leds_per_block": round(sparse_stats["leds"] / sparse_stats["blocks"], 1),
                 "texels_on_all_leds": int(sparse_stats["full_rows"]),
@@ -532,6 +553,18 @@ def reconstruct(
     if _collect is not None:
         _collect.update(device=device, lum_sum=lum_sum, counts=counts, lum_counts=lum_counts, n_experts=n_experts)
     return svbrdf
+
+
+def _residual_summary(residual, refined: int, refine: bool) -> dict:
+    """Median and p90 of the relative measurement residual before and after the refinement (report.json):
+    where the maps do not explain the photographs."""
+    stat = lambda r: {"median": round(float(np.median(r)), 5), "p90": round(float(np.percentile(r, 90)), 5)}
+    out = {"definition": "|m - m(maps)| / |m| per texel over all patterns and channels", "refined": bool(refine),
+           "before": stat(residual[:, 0]) if residual.size else None,
+           "after": stat(residual[:, 1]) if residual.size else None}
+    if refine:
+        out["refined_texels"] = int(refined)
+    return out
 
 
 def _status_summary(status_counts) -> dict:
@@ -573,7 +606,7 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True,
     """
     from .outdir import atomic_output_dir, write_json
     from .outputs.report_html import write_report_html
-    from .viz import write_gating_pictures
+    from .viz import write_gating_pictures, write_residual_picture
 
     collect: dict = {}
     inputs = reconstruction_inputs(scan_dir, model, kwargs.get("patterns"))
@@ -589,6 +622,8 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True,
             tmp / "viz", collect["device"], svbrdf.expert, svbrdf.gate, svbrdf.mask,
             collect["n_experts"], collect["lum_sum"], collect["counts"], collect["lum_counts"],
         )
+        if svbrdf.residual is not None:
+            write_residual_picture(tmp / "viz" / "residual.png", svbrdf.residual, svbrdf.mask)
         report["timings_s"]["write_viz"] = round(time.perf_counter() - t0, 4)
         if materials:
             t0 = time.perf_counter()

@@ -10,6 +10,8 @@ Layout of a maps folder (reconstruction output, or simulator ground truth)::
     maps/roughness.exr             R = ax (along the tangent), G = ay, B = 0
     maps/mask.png                  8-bit, 255 where the texel is valid
     maps/expert.exr, maps/gate.exr single channel "Y" (where a network ran)
+    maps/residual.exr              R = relative measurement residual of the lumitexel fit, G = after
+                                   the refinement (equal without it), B = 0 (reconstructions only)
     previews/*.png                 8-bit sRGB pictures of each map
 
 EXR files are float32, zip-compressed (lossless), channels named R, G, B.
@@ -52,6 +54,8 @@ class SVBRDF:
     mask : (R, R) bool  texels that were seen / fitted
     expert : (R, R) int32 or None  chosen expert per texel
     gate : (R, R) float32 or None  the chosen expert's probability
+    residual : (R, R, 2) float32 or None  relative measurement residual ``|m - m(maps)| / |m|`` of
+        the lumitexel fit and after the measurement-space refinement (reconstructions only)
     sample_size_mm : (2,)  physical width (x) and height (y) of the map
     meta : dict  provenance written to ``svbrdf.json``
     """
@@ -64,6 +68,7 @@ class SVBRDF:
     mask: np.ndarray
     expert: np.ndarray | None = None
     gate: np.ndarray | None = None
+    residual: np.ndarray | None = None
     sample_size_mm: np.ndarray = field(default_factory=lambda: np.array([200.0, 200.0]))
     meta: dict = field(default_factory=dict)
     sources: tuple = field(default=(), repr=False, compare=False)
@@ -107,6 +112,9 @@ class SVBRDF:
             write_exr(d / "maps" / "expert.exr", self.expert.astype(np.float32)[..., None], channel_names=["Y"])
         if self.gate is not None:
             write_exr(d / "maps" / "gate.exr", self.gate.astype(np.float32)[..., None], channel_names=["Y"])
+        if self.residual is not None:
+            r = np.asarray(self.residual, np.float32)
+            write_exr(d / "maps" / "residual.exr", np.concatenate([r, np.zeros_like(r[..., :1])], -1))
         if previews:
             self.write_previews(d / "previews")
         doc = {
@@ -150,6 +158,11 @@ class SVBRDF:
             meta = read_json(d / "svbrdf.json")
             if not isinstance(meta, dict) or meta.get("format") != FORMAT:
                 raise InputError(f"format must be '{FORMAT}'", d / "svbrdf.json")
+            size = meta.get("sample_size_mm", [200.0, 200.0])
+            if not (isinstance(size, list) and len(size) == 2 and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 10000 for v in size)):
+                raise InputError(f"sample_size_mm must be two numbers in (0, 10000] mm (as a device's sample.size_mm), "
+                                 f"got {json.dumps(size)[:60]}", d / "svbrdf.json")
         maps = {k: read_image(d / "maps" / f, channels=3) for k, f in MAP_FILES.items()}
         shapes = {v.shape[:2] for v in maps.values()}
         if len(shapes) != 1 or next(iter(shapes))[0] != next(iter(shapes))[1]:
@@ -164,6 +177,11 @@ class SVBRDF:
             expert = np.rint(read_image(d / "maps" / "expert.exr")[..., 0]).astype(np.int32)
         if (d / "maps" / "gate.exr").exists():
             gate = read_image(d / "maps" / "gate.exr")[..., 0].astype(np.float32)
+        residual = None
+        if (d / "maps" / "residual.exr").exists():
+            residual = np.ascontiguousarray(read_image(d / "maps" / "residual.exr", channels=3)[..., :2], np.float32)
+            if residual.shape[:2] != (res, res):
+                raise InputError(f"residual map is {residual.shape[:2]}, maps are {res}x{res}", d / "maps" / "residual.exr")
         for k, v in maps.items():
             if not np.all(np.isfinite(v[mask])):
                 raise InputError("map holds NaN or Inf", d / "maps" / MAP_FILES[k])
@@ -176,6 +194,7 @@ class SVBRDF:
             mask=mask,
             expert=expert,
             gate=gate,
+            residual=residual,
             sample_size_mm=np.asarray(meta.get("sample_size_mm", [200.0, 200.0]), float),
             meta={k: v for k, v in meta.items() if k not in ("format", "version")},
             sources=(("maps folder", os.fspath(d)),),

@@ -146,3 +146,57 @@ def write_gating_pictures(out_dir, device, expert, gate, mask, n_experts, expert
     }
     (d / "gating.json").write_text(json.dumps(info, indent=1) + "\n")
     return info
+
+
+# 3 x 5 bitmap glyphs for the colour bar's labels (rows top to bottom, bits left to right)
+_GLYPHS = {
+    "0": (7, 5, 5, 5, 7), "1": (2, 6, 2, 2, 7), "2": (7, 1, 7, 4, 7), "3": (7, 1, 7, 1, 7), "4": (5, 5, 7, 1, 1),
+    "5": (7, 4, 7, 1, 7), "6": (7, 4, 7, 5, 7), "7": (7, 1, 1, 1, 1), "8": (7, 5, 7, 5, 7), "9": (7, 5, 7, 1, 7),
+    ".": (0, 0, 0, 0, 2), "%": (5, 1, 2, 4, 5), " ": (0, 0, 0, 0, 0),
+}
+
+
+def draw_text(img: np.ndarray, text: str, row: int, col: int, scale: int = 2, value: float = 1.0) -> None:
+    """Draw ``text`` (digits, '.', '%', ' ') into ``img`` (H, W, 3) in place, top-left at (row, col)."""
+    for k, ch in enumerate(text):
+        for r, bits in enumerate(_GLYPHS[ch]):
+            for c in range(3):
+                if bits >> (2 - c) & 1:
+                    r0, c0 = row + r * scale, col + (4 * k + c) * scale
+                    img[max(r0, 0):max(r0 + scale, 0), max(c0, 0):max(c0 + scale, 0)] = value
+
+
+RESIDUAL_RANGE = (1e-3, 1.0)
+"""The residual picture's colour scale: logarithmic from 0.1 % to 100 % relative residual."""
+
+
+def residual_picture(residual: np.ndarray, mask: np.ndarray, bar_width: int = 90) -> np.ndarray:
+    """(H, W + bar_width, 3) linear RGB: the residual map on a log colour scale and its labelled colour bar.
+
+    ``residual`` (H, W) relative residual; texels outside ``mask`` are dark gray.
+    """
+    lo, hi = RESIDUAL_RANGE
+    H, W = residual.shape
+    x = (np.log10(np.clip(residual, lo, hi)) - np.log10(lo)) / (np.log10(hi) - np.log10(lo))
+    img = np.full((H, W + bar_width, 3), 0.02)
+    img[:, :W] = _colormap(np.where(mask, x, np.nan))
+    H2 = max(H, 120)
+    if H2 > H:
+        img = np.concatenate([img, np.full((H2 - H, W + bar_width, 3), 0.02)], 0)
+    top, bottom = 8, H2 - 8
+    ramp = 1.0 - (np.arange(top, bottom) - top) / max(bottom - top - 1, 1)
+    img[top:bottom, W + 6:W + 22] = _colormap(ramp)[:, None, :]
+    scale = 2 if H2 >= 200 else 1
+    decades = int(round(np.log10(hi) - np.log10(lo)))
+    for d in range(decades + 1):
+        v = lo * 10 ** d
+        r = int(round(bottom - 1 - d / decades * (bottom - top - 1)))
+        img[r, W + 22:W + 28] = 1.0
+        label = f"{v * 100:g}%"
+        draw_text(img, label, min(max(r - 2 * scale, 0), H2 - 5 * scale), W + 30, scale)
+    return img
+
+
+def write_residual_picture(path, residual: np.ndarray, mask: np.ndarray) -> None:
+    """``viz/residual.png``: the residual after the refinement (the last channel of ``residual`` (H, W, C))."""
+    write_png8(Path(path), residual_picture(residual[..., -1], mask))

@@ -23,10 +23,12 @@ from ..safety import FOLDER_RULE_HELP
 @click.option("--threads", default=None, type=click.IntRange(1, 256), help="Inference threads per scan (default 2).")
 @click.option("--patterns", type=click.Path(path_type=str), help="Patterns .npy; its hash must match every scan and the model.")
 @click.option("--all-leds", is_flag=True, help="Decode the specular lumitexel on every LED (see reconstruct --help).")
+@click.option("--refine/--no-refine", default=False, show_default=True,
+              help="Refine each texel against its own measurements (see reconstruct --help).")
 @click.option("--no-materials", is_flag=True, help="Skip the glTF/USD materials.")
 @click.option("--json", "json_out", is_flag=True, help="Print the summary as JSON instead of a table.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
-def command(scans, out_root, model, jobs, workers, executor, address, resolution, chunk, threads, patterns, all_leds,
+def command(scans, out_root, model, jobs, workers, executor, address, resolution, chunk, threads, patterns, all_leds, refine,
             no_materials, json_out, quiet):
     """Reconstruct every SCAN folder into OUT/<scan name>.
 
@@ -38,7 +40,8 @@ def command(scans, out_root, model, jobs, workers, executor, address, resolution
 
     from ..batch import batch, summary_table
 
-    kwargs = dict(resolution=resolution, chunk=chunk, patterns=patterns, sparse=not all_leds, materials=not no_materials)
+    kwargs = dict(resolution=resolution, chunk=chunk, patterns=patterns, sparse=not all_leds, refine=refine,
+                  materials=not no_materials)
     if workers is not None:
         kwargs["workers"] = workers
     if threads is not None:

@@ -23,11 +23,14 @@ from ..safety import FOLDER_RULE_HELP
 @click.option("--all-leds", is_flag=True,
               help="Decode the specular lumitexel on every LED and fit from all of them (~2x slower inference; "
                    "default: only the LEDs the fit reads, docs/performance.md).")
+@click.option("--refine/--no-refine", default=False, show_default=True,
+              help="Refine each texel's normal, tangent, roughness and albedos against its own measurements after "
+                   "the lumitexel fit (docs/fitting.md, 'Refinement': more accurate maps, slower).")
 @click.option("--no-materials", is_flag=True, help="Skip the glTF/USD materials.")
 @click.option("--overwrite", is_flag=True, help="Replace OUT even if it is not an earlier svbrdf-tool output (never an input, a scan, a model or a device folder).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bars.")
 def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, threads, executor, address, all_leds,
-            no_materials, overwrite, quiet):
+            refine, no_materials, overwrite, quiet):
     """Reconstruct the anisotropic GGX SVBRDF of SCAN_DIR into OUT.
 
     Ingests the HDR capture stack, runs the gated network in chunks, fits GGX per
@@ -39,7 +42,7 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
     out = reconstruct_to_folder(
         scan_dir, out_dir, model=model, materials=not no_materials, overwrite=overwrite,
         resolution=resolution, patterns=patterns, chunk=chunk, workers=workers, threads=threads, progress=not quiet,
-        executor=executor, address=address, sparse=not all_leds,
+        executor=executor, address=address, sparse=not all_leds, refine=refine,
     )
     import json
 
@@ -52,9 +55,15 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
     for w in report.get("warnings", []):
         click.echo(f"warning: {w}", err=True)
     click.echo(f"wrote {out}/")
-    click.echo(f"  maps/        diffuse_albedo, specular_albedo, normal, tangent, roughness (EXR), mask, expert, gate")
+    click.echo(f"  maps/        diffuse_albedo, specular_albedo, normal, tangent, roughness (EXR), mask, expert, gate, "
+               f"residual")
     click.echo(f"  previews/    PNG pictures of the maps")
-    click.echo(f"  viz/         experts.png, expert_lumitexels.png, gate_histogram.png, gating.json")
+    click.echo(f"  viz/         experts.png, expert_lumitexels.png, gate_histogram.png, gating.json, residual.png")
+    res = st.get("measurement_residual") or {}
+    if res.get("after"):
+        click.echo(f"  residual     median {100 * res['after']['median']:.2f} %, p90 {100 * res['after']['p90']:.2f} % "
+                   f"of the measurements" + (f" (lumitexel fit: {100 * res['before']['median']:.2f} %, "
+                                              f"{res.get('refined_texels', 0)} texels refined)" if res.get("refined") else ""))
     if "materials" in report:
         click.echo(f"  materials    {', '.join(report['materials'])}")
     click.echo(f"  report.json  inputs, model, timings, statistics, warnings")

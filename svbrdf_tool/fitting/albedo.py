@@ -81,6 +81,20 @@ def box_lsq_2(H, g, lo, hi):
     return np.stack([best1, best2], -1)
 
 
+def albedo_weights(rig: Rig, patterns, led_intensity_rgb=None) -> np.ndarray:
+    """(L, J) weights of the per-channel measurements: the patterns' transpose (J = K) where every
+    channel has the rig's gray intensity, else per channel the patterns times the channel's intensity
+    ratio ``I_lc / I_l`` (J = 3K, column ``c K + k``)."""
+    P = np.asarray(patterns, np.float64)
+    if led_intensity_rgb is None:
+        return P.T
+    gray = np.asarray(rig.led_intensity, np.float64)
+    ratio = (np.asarray(led_intensity_rgb, np.float64) / np.where(gray > 0, gray, 1.0)[:, None]).T  # (3, L)
+    if np.allclose(ratio, 1.0):
+        return P.T
+    return np.concatenate([P.T * ratio[c][:, None] for c in range(3)], axis=1)
+
+
 def rgb_albedo(
     rig: Rig,
     positions_mm,
@@ -93,6 +107,7 @@ def rgb_albedo(
     led_intensity_rgb=None,
     upper=(1.0, 10.0),
     block: int = 4096,
+    return_basis: bool = False,
 ):
     """Per-channel ``rho_d`` and ``rho_s`` (each (N, 3)) by bounded least squares against the measurements.
 
@@ -107,28 +122,25 @@ def rgb_albedo(
     block : texels per call of :func:`~svbrdf_tool.fitting.patterned.pattern_basis` (bounds the (block, 3, K) arrays;
         the per-LED work runs in its own cache-sized blocks)
 
+    return_basis : also return ``(a, b)``, each (N, 3, K): the unit-albedo diffuse and specular
+        measurements of each channel and pattern at this geometry (what the refinement starts from)
+
     Returns
     -------
     rho_d (N, 3), rho_s (N, 3), residual (N, 3): RMS of the channel's residual over
-    the K patterns, relative to the RMS of its measurements (0 for dark channels).
+    the K patterns, relative to the RMS of its measurements (0 for dark channels);
+    then ``a, b`` with ``return_basis``.
     """
     N = positions_mm.shape[0]
-    P = np.asarray(patterns, np.float64)
-    K = P.shape[0]
-    if led_intensity_rgb is None:
-        ratio = None
-    else:
-        gray = np.asarray(rig.led_intensity, np.float64)
-        ratio = (np.asarray(led_intensity_rgb, np.float64) / np.where(gray > 0, gray, 1.0)[:, None]).T  # (3, L)
-        if np.allclose(ratio, 1.0):
-            ratio = None
-    # weights (L, J): the patterns, or per channel the patterns times the channel's intensity ratio (column c K + k)
-    weights = P.T if ratio is None else np.concatenate([P.T * ratio[c][:, None] for c in range(3)], axis=1)
+    K = np.asarray(patterns).shape[0]
+    weights = albedo_weights(rig, patterns, led_intensity_rgb)
+    ratio = None if weights.shape[1] == K else True
     lo = np.zeros(2)
     hi = np.array([np.inf if u is None else float(u) for u in upper])
     rho_d = np.zeros((N, 3))
     rho_s = np.zeros((N, 3))
     resid = np.zeros((N, 3))
+    basis = (np.zeros((N, 3, K)), np.zeros((N, 3, K))) if return_basis else None
     for s in range(0, N, block):
         sl = slice(s, min(s + block, N))
         frame = orthonormal_frame(np.asarray(normal[sl], np.float64), np.asarray(tangent[sl], np.float64))
@@ -140,6 +152,8 @@ def rgb_albedo(
             b = np.repeat(b[:, None, :], 3, axis=1)
         else:
             a, b = a.reshape(n, 3, K), b.reshape(n, 3, K)
+        if basis is not None:
+            basis[0][sl], basis[1][sl] = a, b
         meas = np.asarray(measurements_rgb[sl], np.float64).transpose(0, 2, 1)  # (B, 3, K)
         H = np.stack(
             [np.stack([np.sum(a * a, -1), np.sum(a * b, -1)], -1), np.stack([np.sum(a * b, -1), np.sum(b * b, -1)], -1)],
@@ -151,4 +165,6 @@ def rgb_albedo(
         res = meas - x[..., 0:1] * a - x[..., 1:2] * b
         scale = np.sqrt(np.mean(meas * meas, -1))
         resid[sl] = np.where(scale > 0, np.sqrt(np.mean(res * res, -1)) / np.where(scale > 0, scale, 1.0), 0.0)
+    if basis is not None:
+        return rho_d, rho_s, resid, basis[0], basis[1]
     return rho_d, rho_s, resid

@@ -107,6 +107,46 @@ def _catmull_rom(t):
     return np.stack([(-t3 + 2 * t2 - t) / 2, (3 * t3 - 5 * t2 + 2) / 2, (-3 * t3 + 4 * t2 + t) / 2, (t3 - t2) / 2], -1)
 
 
+def bicubic(values, x0: float, y0: float, spacing: float, positions_mm) -> np.ndarray:
+    """Catmull-Rom interpolation of node values (ny, nx, C) at the (N, >= 2) positions: (N, C), values' dtype.
+
+    Node ``(j, i)`` sits at ``(x0 + i spacing, y0 + j spacing)``; each position needs one node
+    beyond its cell on every side (the tables' ``covers``).
+    """
+    p = np.asarray(positions_mm, float)
+    ny, nx, C = values.shape
+    fx = (p[:, 0] - x0) / spacing
+    fy = (p[:, 1] - y0) / spacing
+    ix = np.clip(np.floor(fx).astype(int), 1, nx - 3)
+    iy = np.clip(np.floor(fy).astype(int), 1, ny - 3)
+    wx = _catmull_rom(fx - ix)  # (N, 4)
+    wy = _catmull_rom(fy - iy)
+    off = np.arange(-1, 3)
+    flat = ((iy[:, None] + off)[:, :, None] * nx + (ix[:, None] + off)[:, None, :]).reshape(-1, 16)
+    w = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 1, 16).astype(values.dtype)
+    return np.matmul(w, values.reshape(-1, C)[flat])[:, 0]  # (N, C)
+
+
+def lattice(lo_xy, hi_xy, spacing_mm: float):
+    """``(lo_i, n)``: the first node index (2,) and the node counts (2,) of a bicubic table covering the box."""
+    h = float(spacing_mm)
+    lo_i = np.floor(np.asarray(lo_xy, float) / h).astype(int) - 1
+    hi_i = np.floor(np.asarray(hi_xy, float) / h).astype(int) + 2
+    return lo_i, hi_i - lo_i + 1
+
+
+def covered(positions_mm, x0, y0, spacing, shape, z_mm) -> bool:
+    """True when every position lies on the plane ``z_mm`` and inside a table of ``shape`` (ny, nx, ...)."""
+    p = np.asarray(positions_mm, float)
+    ny, nx = shape[:2]
+    fx = (p[:, 0] - x0) / spacing
+    fy = (p[:, 1] - y0) / spacing
+    return bool(
+        np.all(np.abs(p[:, 2] - z_mm) < 1e-6)
+        and np.all((fx >= 1) & (fx <= nx - 2) & (fy >= 1) & (fy <= ny - 2))
+    )
+
+
 @dataclass(frozen=True)
 class GroupBasisTable:
     """``A_G`` of :func:`group_basis` on a regular grid of the plane ``z = z_mm``, interpolated bicubically.
@@ -138,9 +178,7 @@ class GroupBasisTable:
         ``previous``: a table of the same rig, plane and spacing whose nodes are reused.
         """
         h = float(spacing_mm)
-        lo_i = np.floor(np.asarray(lo_xy, float) / h).astype(int) - 1
-        hi_i = np.floor(np.asarray(hi_xy, float) / h).astype(int) + 2
-        n = hi_i - lo_i + 1
+        lo_i, n = lattice(lo_xy, hi_xy, h)
         G = layout.size.size
         values = np.zeros((n[1], n[0], G * 4), np.float32)
         todo = np.ones((n[1], n[0]), bool)
@@ -168,30 +206,12 @@ class GroupBasisTable:
 
     def covers(self, positions_mm) -> bool:
         """True when every position is on the plane and inside the interpolation range."""
-        p = np.asarray(positions_mm, float)
-        ny, nx = self.values.shape[:2]
-        fx = (p[:, 0] - self.x0) / self.spacing
-        fy = (p[:, 1] - self.y0) / self.spacing
-        return bool(
-            np.all(np.abs(p[:, 2] - self.z_mm) < 1e-6)
-            and np.all((fx >= 1) & (fx <= nx - 2) & (fy >= 1) & (fy <= ny - 2))
-        )
+        return covered(positions_mm, self.x0, self.y0, self.spacing, self.values.shape, self.z_mm)
 
     def __call__(self, positions_mm):
         """``(A, u, cone)`` as :func:`group_basis`; the positions must be covered."""
-        p = np.asarray(positions_mm, float)
-        ny, nx, C = self.values.shape
-        fx = (p[:, 0] - self.x0) / self.spacing
-        fy = (p[:, 1] - self.y0) / self.spacing
-        ix = np.clip(np.floor(fx).astype(int), 1, nx - 3)
-        iy = np.clip(np.floor(fy).astype(int), 1, ny - 3)
-        wx = _catmull_rom(fx - ix)  # (N, 4)
-        wy = _catmull_rom(fy - iy)
-        off = np.arange(-1, 3)
-        flat = ((iy[:, None] + off)[:, :, None] * nx + (ix[:, None] + off)[:, None, :]).reshape(-1, 16)
-        w = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 1, 16).astype(np.float32)
-        nodes = self.values.reshape(-1, C)[flat]  # (N, 16, C)
-        v = np.matmul(w, nodes)[:, 0].astype(np.float64).reshape(-1, self.n_groups, 4)
+        v = bicubic(self.values, self.x0, self.y0, self.spacing, positions_mm).astype(np.float64)
+        v = v.reshape(-1, self.n_groups, 4)
         A = v[..., :3]
         u = A / np.maximum(np.linalg.norm(A, axis=-1, keepdims=True), 1e-300)
         return A, u, v[..., 3] + CONE_SAFETY_RAD

@@ -50,12 +50,13 @@ from .._pools import blas_single_threaded, sigint_blocked, single_threaded_child
 from ..errors import InputError, SvbrdfError
 from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
 from ..physics.lumitexel import Rig
-from .albedo import rgb_albedo
+from .albedo import albedo_weights, rgb_albedo
 from .diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis, rho_d_at
 from .forward import gathered_light_geometry, orthonormal_frame, specular_local, to_local
 from .init import ALPHA_START, closed_form_lobe
 from .leds import LedTables, Selection, lit_leds, select_leds
 from .lm import LobeData, LobeState, levenberg_marquardt
+from .refine import RefineConfig, refine_texels
 
 # status bits (FitResult.status)
 NO_DIFFUSE = 1  #: no usable diffuse signal: rho_d = 0, normal from the specular lobe
@@ -115,6 +116,14 @@ class FitConfig:
     """Upper bound of the RGB diffuse albedo (None: non-negative only)."""
     rho_s_max: float | None = RHO_S_MAX
     """Upper bound of the RGB specular albedo (None: non-negative only)."""
+    refine: RefineConfig | None = None
+    """Refine every texel against its measurements after the lumitexel fit (:mod:`.refine`), or not (None).
+    Needs the measurements; :meth:`refined` gives the default settings."""
+
+    @classmethod
+    def refined(cls, **overrides) -> "FitConfig":
+        """The default fit followed by the measurement-space refinement (:class:`~.refine.RefineConfig` defaults)."""
+        return cls(**{"refine": RefineConfig(), **overrides})
 
     @classmethod
     def accurate(cls, **overrides) -> "FitConfig":
@@ -147,6 +156,9 @@ class FitResult:
     rgb_residual : (N, 3) RMS residual of the RGB solve relative to the measurements' RMS (0 if not run)
     iterations : (N,) int32 LM iterations (coarse + fine)
     status : (N,) uint8 bit flags NO_DIFFUSE, NO_SPECULAR, INIT_FALLBACK, NOT_CONVERGED, NO_SIGNAL
+    residual_before, residual_after : (N,) relative RMS residual of the measurements (all patterns and
+        channels) at the lumitexel fit and after the refinement (equal without it; 0 without measurements)
+    refined : (N,) bool, the refinement changed the texel
     """
 
     normal: np.ndarray
@@ -163,6 +175,9 @@ class FitResult:
     rgb_residual: np.ndarray
     iterations: np.ndarray
     status: np.ndarray
+    residual_before: np.ndarray
+    residual_after: np.ndarray
+    refined: np.ndarray
 
     @property
     def bitangent(self) -> np.ndarray:
@@ -173,7 +188,8 @@ class FitResult:
         return int(self.ax.shape[0])
 
 
-_FLOAT_FIELDS = {"normal", "tangent", "ax", "ay", "rho_d_gray", "rho_s_gray", "rho_d_rgb", "rho_s_rgb"}
+_FLOAT_FIELDS = {"normal", "tangent", "ax", "ay", "rho_d_gray", "rho_s_gray", "rho_d_rgb", "rho_s_rgb",
+                 "residual_before", "residual_after"}
 
 
 def _empty_result(N: int) -> dict:
@@ -192,6 +208,9 @@ def _empty_result(N: int) -> dict:
         "rgb_residual": np.zeros((N, 3)),
         "iterations": np.zeros(N, np.int32),
         "status": np.zeros(N, np.uint8),
+        "residual_before": np.zeros(N),
+        "residual_after": np.zeros(N),
+        "refined": np.zeros(N, bool),
     }
 
 
@@ -264,6 +283,8 @@ class FitContext:
     table: GroupBasisTable | None
     patterns: np.ndarray | None = None
     led_intensity_rgb: np.ndarray | None = None
+    refine_leds: LedTables | None = None  # the refinement's neighbour tables (k_leds neighbours per LED)
+    rig_key: str = ""
 
     @classmethod
     def build(cls, rig: Rig, config: FitConfig, positions_mm, patterns=None, led_intensity_rgb=None) -> "FitContext":
@@ -292,7 +313,13 @@ class FitContext:
                             rig, layout, lo, hi, tkey[0], tkey[1], previous=cached
                         )
                         entry["tables"][tkey] = table
-        return cls(rig, config, leds, layout, table, patterns, led_intensity_rgb)
+            refine_leds = None
+            if config.refine is not None:
+                kr = int(config.refine.k_leds)
+                refine_leds = entry["leds"].get(kr)
+                if refine_leds is None:
+                    refine_leds = entry["leds"][kr] = LedTables.build(rig, kr)
+        return cls(rig, config, leds, layout, table, patterns, led_intensity_rgb, refine_leds, _rig_key(rig))
 
 
 # ----------------------------------------------------------------------------- canonical frame
@@ -479,10 +506,29 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
     out["status"] = status
     if measurements_rgb is not None:
         upper = (cfg.rho_d_max, cfg.rho_s_max)
-        rd, rs, res = rgb_albedo(
-            rig, pos, n, t, ax, ay, measurements_rgb, ctx.patterns, ctx.led_intensity_rgb, upper=upper
+        rd, rs, res, a0, b0 = rgb_albedo(
+            rig, pos, n, t, ax, ay, measurements_rgb, ctx.patterns, ctx.led_intensity_rgb, upper=upper,
+            return_basis=True
         )
         out["rho_d_rgb"], out["rho_s_rgb"], out["rgb_residual"] = rd, rs, res
+        meas = np.asarray(measurements_rgb, np.float64)
+        ch = np.sqrt(np.mean(meas * meas, axis=1))  # (N, 3) each channel's RMS measurement
+        tot = np.sqrt(np.sum(ch * ch, 1))
+        out["residual_before"] = np.where(tot > 0, np.sqrt(np.sum((res * ch) ** 2, 1)) / np.where(tot > 0, tot, 1), 0.0)
+        out["residual_after"] = out["residual_before"].copy()
+        live = np.flatnonzero(~no_signal & (tot > 0))
+        if cfg.refine is not None and live.size:
+            hi = np.array([np.inf if u is None else float(u) for u in upper])
+            r = refine_texels(cfg.refine, rig, ctx.rig_key, ctx.layout, ctx.refine_leds.coarse,
+                              ctx.refine_leds.neighbours, albedo_weights(rig, ctx.patterns, ctx.led_intensity_rgb),
+                              pos[live], wo[live], n[live], t[live], ax[live], ay[live], rd[live], rs[live],
+                              meas[live], a0[live], b0[live], hi)
+            frame_r = np.stack([r["tangent"], np.cross(r["normal"], r["tangent"]), r["normal"]], -1)
+            t[live], _, n[live], ax[live], ay[live] = canonical_frame(frame_r, r["ax"], r["ay"], cfg.iso_tolerance)
+            out.update(normal=n, tangent=t, ax=ax, ay=ay)
+            out["rho_d_rgb"][live], out["rho_s_rgb"][live] = r["rho_d"], r["rho_s"]
+            out["residual_after"][live] = r["residual_after"]
+            out["refined"][live] = r["refined"]
     else:
         out["rho_d_rgb"] = np.repeat(rho_d[:, None], 3, 1)
         out["rho_s_rgb"] = np.repeat(rho_s[:, None], 3, 1)
