@@ -69,6 +69,8 @@ def main(argv=None):
     ap.add_argument("--camera-scale", type=float, default=0.25)
     ap.add_argument("--oracle-texels", type=int, default=2000)
     ap.add_argument("--doc", default=str(ROOT / "docs" / "quality.md"))
+    ap.add_argument("--refine", choices=["off", "on", "both"], default="both",
+                    help="reconstruct without / with the measurement-space refinement, or both (same scan, same model)")
     args = ap.parse_args(argv)
 
     from svbrdf_tool.compare import compare
@@ -88,24 +90,30 @@ def main(argv=None):
                  resolution=args.resolution, camera_scale=args.camera_scale, holdout=1, holdout_kind="sparse",
                  seed=0, progress=False)
         t1 = time.perf_counter()
-        recon = out / f"{mat}-recon"
-        if recon.exists():
-            shutil.rmtree(recon)
-        # in a child process, so that its peak memory is measured (ru_maxrss of the largest child so far)
-        subprocess.run([sys.executable, "-m", "svbrdf_tool.cli", "reconstruct", str(scan), "-o", str(recon), "--model",
-                        args.model, "--resolution", str(args.resolution), "--no-materials", "-q"], check=True,
-                       stdout=subprocess.DEVNULL)
-        t2 = time.perf_counter()
-        stages = json.loads((recon / "report.json").read_text())["timings_s"]
-        peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-        err = compare(SVBRDF.load(recon), SVBRDF.load(scan / "gt"))
-        val = validate(recon, scan, holdout=0, output=out / f"{mat}-validation.png", progress=False)
-        orc = oracle_fit(SVBRDF.load(scan / "gt"), device, args.oracle_texels)
-        row = {"material": mat, "network": err, "oracle_fit": orc, "relit_holdout": {"ssim": val["ssim"], "psnr_db": val["psnr_db"]},
-               "seconds": {"simulate": round(t1 - t0, 1), "reconstruct": round(t2 - t1, 1),
-                           **{k: round(stages.get(k, 0.0), 1) for k in ("ingest", "inference", "fitting", "total")}},
-               "valid_texels": json.loads((recon / "report.json").read_text())["statistics"]["valid_texels"],
-               "peak_rss_mb_largest_child": round(peak_mb)}
+        row = {"material": mat, "seconds": {"simulate": round(t1 - t0, 1)}}
+        for refine in {"off": [False], "on": [True], "both": [False, True]}[args.refine]:
+            key = "refined" if refine else "network"
+            recon = out / (f"{mat}-recon" + ("-refined" if refine else ""))
+            if recon.exists():
+                shutil.rmtree(recon)
+            t1 = time.perf_counter()
+            # in a child process, so that its peak memory is measured (ru_maxrss of the largest child so far)
+            subprocess.run([sys.executable, "-m", "svbrdf_tool.cli", "reconstruct", str(scan), "-o", str(recon),
+                            "--model", args.model, "--resolution", str(args.resolution), "--no-materials", "-q",
+                            "--refine" if refine else "--no-refine"], check=True, stdout=subprocess.DEVNULL)
+            t2 = time.perf_counter()
+            report = json.loads((recon / "report.json").read_text())
+            stages = report["timings_s"]
+            err = compare(SVBRDF.load(recon), SVBRDF.load(scan / "gt"))
+            val = validate(recon, scan, holdout=0, output=out / f"{mat}-{key}-validation.png", progress=False)
+            row[key] = err
+            row[f"relit_holdout_{key}"] = {"ssim": val["ssim"], "psnr_db": val["psnr_db"]}
+            row[f"residual_{key}"] = report["statistics"].get("measurement_residual")
+            row["seconds"][key] = {"reconstruct": round(t2 - t1, 1),
+                                   **{k: round(stages.get(k, 0.0), 1) for k in ("ingest", "inference", "fitting", "total")}}
+            row["valid_texels"] = report["statistics"]["valid_texels"]
+        row["oracle_fit"] = oracle_fit(SVBRDF.load(scan / "gt"), device, args.oracle_texels)
+        row["peak_rss_mb_largest_child"] = round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
         rows.append(row)
         print(json.dumps(row), flush=True)
         (out / "quality.json").write_text(json.dumps(rows, indent=1))
@@ -132,24 +140,45 @@ def write_doc(rows, args, path: Path):
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        for key, label in (("network", "network"), ("oracle_fit", "oracle")):
+        for key, label in (("network", "network"), ("refined", "network + refine"), ("oracle_fit", "oracle")):
+            if key not in r:
+                continue
             e = r[key]
-            relit = f"{r['relit_holdout']['ssim']:.3f} / {r['relit_holdout']['psnr_db']:.1f} dB" if key == "network" else ""
+            hold = r.get(f"relit_holdout_{key}")
+            relit = f"{hold['ssim']:.3f} / {hold['psnr_db']:.1f} dB" if hold else ""
             lines.append(
                 f"| {r['material']} | {label} | {f(e['normal_deg'], 'median')} / {f(e['normal_deg'], 'p90')} | "
                 f"{f(e['tangent_deg_anisotropic'], 'median')} / {f(e['tangent_deg_anisotropic'], 'p90')} | "
                 f"{f(e['alpha_rel'], 'median', 100, 1)} % / {f(e['alpha_rel'], 'p90', 100, 1)} % | "
                 f"{f(e['rho_d_abs'], 'median', 1, 3)} | {f(e['rho_s_rel'], 'median', 100, 1)} % | {relit} |"
             )
-    lines += ["", "Validation figures (photo | ours | error) of the held-out pattern: `<material>-validation.png` in the output folder.", "",
+    lines += ["", "Measurement residual (`report.json` statistics.measurement_residual: |m - m(maps)| / |m| per texel, "
+              "median / p90) and how it tracks the true normal error (`svbrdf-tool compare`: texels in quintiles of the "
+              "residual after refinement, median normal error per quintile; Spearman rank correlation):", "",
+              "| material | pipeline | residual median / p90 | normal median per residual quintile (deg) | Spearman |",
+              "|---|---|---|---|---|"]
+    for r in rows:
+        for key, label in (("network", "network"), ("refined", "network + refine")):
+            if key not in r or not r.get(f"residual_{key}"):
+                continue
+            res = r[f"residual_{key}"]["after"]
+            rb = r[key].get("residual_vs_error") or {}
+            q = " / ".join("–" if b["normal_deg_median"] is None else f"{b['normal_deg_median']:.1f}" for b in rb.get("bins", []))
+            lines.append(f"| {r['material']} | {label} | {100 * res['median']:.1f} % / {100 * res['p90']:.1f} % | {q} | "
+                         f"{rb.get('spearman_residual_normal')} |")
+    lines += ["", "Validation figures (photo | ours | error) of the held-out pattern: `<material>-<pipeline>-validation.png` in the output folder.", "",
               "Time per material (`svbrdf-tool reconstruct` in a child process, default settings: chunk 8,192, 2 fitting "
               "workers, 2 inference threads; peak RSS = the largest process so far):", "",
               "| material | texels | simulate s | reconstruct wall s | ingest s | inference s | fitting s | peak RSS MB |",
               "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        t = r["seconds"]
-        lines.append(f"| {r['material']} | {r['valid_texels']:,} | {t['simulate']:.0f} | {t['reconstruct']:.0f} | "
-                     f"{t['ingest']:.1f} | {t['inference']:.0f} | {t['fitting']:.0f} | {r['peak_rss_mb_largest_child']:,} |")
+        for key in ("network", "refined"):
+            if key not in r["seconds"]:
+                continue
+            t = r["seconds"][key]
+            lines.append(f"| {r['material']}{' (refine)' if key == 'refined' else ''} | {r['valid_texels']:,} | "
+                         f"{r['seconds']['simulate']:.0f} | {t['reconstruct']:.0f} | {t['ingest']:.1f} | "
+                         f"{t['inference']:.0f} | {t['fitting']:.0f} | {r['peak_rss_mb_largest_child']:,} |")
     lines.append("")
     path.write_text("\n".join(lines))
 

@@ -11,6 +11,10 @@ Errors over the texels valid in both:
 - albedo: absolute error of rho_d (RGB) and relative error of rho_s (RGB, where
   the ground truth rho_s > 0.05).
 
+When the reconstruction has a measurement residual map (``maps/residual.exr``), the texels
+are also binned by it (:func:`residual_bins`): how well "where these maps do not explain the
+photographs" predicts where they are wrong.
+
 When resolutions differ the ground truth is resampled to the reconstruction's
 grid by box averaging (an integer factor is required).
 """
@@ -96,6 +100,7 @@ def texel_errors(recon: SVBRDF, gt: SVBRDF) -> dict:
         "alpha_rel": np.stack([np.abs(ra2 - ga) / ga, np.abs(rb2 - gb) / gb], -1),
         "rho_d_abs": np.abs(recon.diffuse_albedo[m] - gt.diffuse_albedo[m]),
         "rho_s_rel": rs,
+        "residual": None if recon.residual is None else recon.residual[m][:, -1],
     }
 
 
@@ -111,7 +116,29 @@ def error_statistics(errors: dict) -> dict:
         "alpha_rel": _stats(errors["alpha_rel"].T.ravel()),  # every ax error, then every ay error
         "rho_d_abs": _stats(errors["rho_d_abs"].ravel()),
         "rho_s_rel": _stats(rs[~np.isnan(rs)]),
+        **({} if errors.get("residual") is None else {"residual_vs_error": residual_bins(errors)}),
     }
+
+
+def residual_bins(errors: dict, n_bins: int = 5) -> dict:
+    """How the measurement residual tracks the true error: texels in quintiles of the residual
+    (``maps/residual.exr``, after refinement), with the median errors in each, and the rank
+    correlation (Spearman) of residual and normal error."""
+    r = np.asarray(errors["residual"], np.float64)
+    edges = np.quantile(r, np.linspace(0, 1, n_bins + 1))
+    which = np.clip(np.searchsorted(edges, r, side="right") - 1, 0, n_bins - 1)
+    med = lambda x: None if x.size == 0 or np.all(np.isnan(x)) else round(float(np.nanmedian(x)), 4)
+    bins = []
+    for b in range(n_bins):
+        k = which == b
+        bins.append({"residual": [round(float(edges[b]), 5), round(float(edges[b + 1]), 5)], "texels": int(k.sum()),
+                     "normal_deg_median": med(errors["normal_deg"][k]),
+                     "alpha_rel_median": med(errors["alpha_rel"][k].ravel()),
+                     "rho_d_abs_median": med(errors["rho_d_abs"][k].ravel()),
+                     "rho_s_rel_median": med(errors["rho_s_rel"][k].ravel())})
+    rank = lambda x: np.argsort(np.argsort(x, kind="stable"), kind="stable").astype(np.float64)
+    rho = float(np.corrcoef(rank(r), rank(errors["normal_deg"]))[0, 1]) if r.size > 2 else None
+    return {"bins": bins, "spearman_residual_normal": None if rho is None or np.isnan(rho) else round(rho, 3)}
 
 
 def compare(recon: SVBRDF, gt: SVBRDF) -> dict:
