@@ -105,6 +105,9 @@ class RefineConfig:
     """Diffuse share of the measured energy at or above which photometric stereo is used."""
     ps_max_condition: float = 1e3
     """Largest condition number of the 3 x 3 photometric-stereo normal matrix that is used."""
+    ps_min_gain: float = 0.5
+    """The photometric-stereo normal replaces the start only where its data cost is below this
+    fraction of the start's (a clear win: a marginal one often leads the LM into a worse basin)."""
     table_spacing_mm: float = 10.0
     """Node spacing of :class:`PatternGroupTable`."""
 
@@ -117,7 +120,7 @@ class PatternGroupTable:
     ``M_Gk = 1/pi sum_{l in G} W_lk g_l wi_l`` (``g_l, wi_l`` of the shared physics'
     ``light_geometry``), so a diffuse texel of albedo ``rho`` and normal ``n`` whose groups
     are each wholly above or below its surface measures ``rho sum_G (M_Gk . n)+`` under
-    column k.  Interpolated bicubically between nodes (:func:`.diffuse.bicubic`).
+    column k.  Interpolated bicubically between nodes (the weights of :func:`.diffuse.bicubic`).
 
     Attributes: x0, y0 (node (0, 0), mm), spacing (mm), z_mm, values (ny, nx, G * J * 3) float32,
     n_groups G, n_cols J.
@@ -527,7 +530,7 @@ def refine_texels(cfg: RefineConfig, rig: Rig, rig_key: str, layout: GroupLayout
             trial = _State(_rotate_normal_to(st.frame[idx], n_ps[idx]), st.la[idx], st.lb[idx], np.zeros((idx.size, 3)))
             sub = prob.sub(idx)
             t_eval = sub.evaluate(trial, derivatives=False)
-            better = t_eval["data"] < start["data"][idx]
+            better = t_eval["data"] < cfg.ps_min_gain * start["data"][idx]
             take = idx[better]
             st.put(take, trial.take(better))
             ps_used[take] = True
