@@ -83,7 +83,7 @@ LOG_ALPHA_MIN, LOG_ALPHA_MAX = float(np.log(ALPHA_MIN)), float(np.log(ALPHA_MAX)
 class RefineConfig:
     """Settings of the measurement-space refinement (recorded in reports; docs/fitting.md)."""
 
-    iterations: int = 6
+    iterations: int = 8
     """Levenberg-Marquardt iterations (each one trial step per texel)."""
     k_leds: int = 96
     """LEDs around the lobe's peak on which the specular term is re-evaluated (the core)."""
@@ -94,11 +94,15 @@ class RefineConfig:
     floor: float = 2e-3
     """Noise floor relative to the channel's brightest measurement."""
     sigma_rot_deg: float = 4.0
-    """Prior standard deviation of the normal's tilt away from the start, degrees."""
+    """Prior standard deviation of the normal's tilt away from the start, degrees (chosen on held-out
+    texels with ``benchmarks/bench_refine.py``: 1, 4 and 15 degrees give median normal errors within
+    0.1 degree of each other, 4 the lowest p90)."""
     sigma_tan_deg: float = 20.0
     """Prior standard deviation of the rotation about the normal (the tangent), degrees."""
-    sigma_log_alpha: float = 0.7
-    """Prior standard deviation of ``log ax`` and ``log ay`` around the lumitexel fit's."""
+    sigma_log_alpha: float = 2.0
+    """Prior standard deviation of ``log ax`` and ``log ay`` around the lumitexel fit's (chosen on
+    held-out texels, ``benchmarks/bench_refine.py``: the decoded lobes' alphas are often off by
+    factors of 2-3, so a tight prior holds them there)."""
     photometric_stereo: bool = True
     """Try the photometric-stereo normal as a start where the texel is diffuse-dominated."""
     ps_min_diffuse_fraction: float = 0.5
