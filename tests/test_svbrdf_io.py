@@ -194,3 +194,18 @@ def test_unreadable_image_is_named(tmp_path):
     assert "frame.exr" in str(e.value)
     with pytest.raises(InputError, match="not found"):
         read_image(tmp_path / "missing.exr")
+
+
+def test_png_reads_from_several_threads_leave_stderr_where_it_was(tmp_path):
+    """A PNG read points file descriptor 2 at a temporary file (libpng prints its own error line) and back; threads
+    reading at once take turns, so fd 2 ends where it began (two swaps interleaved left it on a deleted file)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    png = tmp_path / "a.png"
+    write_png16(png, np.random.default_rng(0).random((32, 32, 3)).astype(np.float32))
+    before = os.fstat(2)
+    with ThreadPoolExecutor(4) as pool:
+        assert all(a.shape == (32, 32, 3) for a in pool.map(lambda _: read_image(png), range(300)))
+    after = os.fstat(2)
+    assert (after.st_dev, after.st_ino) == (before.st_dev, before.st_ino)

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io.images import read_image
-from .scan import Capture, Frame, Sensor, quiet_c_stderr
+from .scan import Capture, Frame, Sensor
 
 #: Variance floor, electrons^2 (keeps weights finite for noise-free float frames at zero signal).
 VARIANCE_FLOOR_E2 = 1e-6
@@ -62,8 +62,7 @@ class MergeResult:
 def read_frame(frame: Frame) -> np.ndarray:
     """Pixels of ``frame`` as (H, W, 3) float32 normalised values; NaN/Inf or a changed size is an error."""
     try:
-        with quiet_c_stderr(frame.path):
-            img = read_image(frame.path, channels=3, dtype="float")
+        img = read_image(frame.path, channels=3, dtype="float")
     except InputError:
         raise
     except Exception as e:  # OpenImageIO raising rather than reporting

@@ -23,10 +23,7 @@ together), one line naming the file.
 
 from __future__ import annotations
 
-import contextlib
 import os
-import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
@@ -221,41 +218,6 @@ def resolve_inside(root: Path, rel: str, where: str, manifest: Path) -> Path:
 
 
 # ------------------------------------------------------------------- headers
-@contextlib.contextmanager
-def quiet_c_stderr(path: Path):
-    """Hold back what C libraries print on file descriptor 2 while reading ``path`` (PNG only).
-
-    libpng prints its own ``libpng error: ...`` line before OpenImageIO reports
-    the failure, which would put a second line beside our one-line error.  The
-    text is kept in a temporary file and replayed to stderr if the read
-    succeeds; if it fails, the InputError raised says the same thing.  Other
-    formats are read untouched.
-    """
-    if Path(path).suffix.lower() != ".png":
-        yield
-        return
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-    except (OSError, ValueError):
-        yield
-        return
-    ok = False
-    with tempfile.TemporaryFile() as held:
-        os.dup2(held.fileno(), 2)
-        try:
-            yield
-            ok = True
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            if ok:
-                held.seek(0)
-                text = held.read()
-                if text:
-                    sys.stderr.write(text.decode("utf-8", "replace"))
-
-
 def read_frame_header(path: Path, exposure_s: float, file: str, where: str, manifest: Path) -> Frame:
     """Check a frame's header (no pixels read): existence, readability, size limit, channels, format."""
     if not path.exists():
@@ -263,8 +225,7 @@ def read_frame_header(path: Path, exposure_s: float, file: str, where: str, mani
     if not path.is_file():
         raise InputError(f"frame is not a regular file ({where} in {manifest.name})", path)
     try:
-        with quiet_c_stderr(path):
-            width, height, channels, fmt = image_spec(path)
+        width, height, channels, fmt = image_spec(path)
     except InputError as e:
         raise InputError(f"{e.problem} ({where})", path) from None
     except Exception as e:  # OpenImageIO raising instead of returning None

@@ -8,7 +8,11 @@ data must be tagged Raw so no sRGB chunk is written.  Every failure raises
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +24,71 @@ MAX_PIXELS = 1 << 28
 RGB frame of about 9,460 x 9,460; headers claiming more are refused before any pixel is allocated."""
 MAX_CHANNELS = 16
 """Most channels of an image read: the tool reads RGB(A) frames and maps, single-channel masks."""
+_STDERR_LOCK = threading.Lock()
+"""Held while file descriptor 2 points elsewhere (:func:`_c_stderr_held`): two threads swapping it at once
+could leave it on a deleted temporary file."""
 
 
 def _oiio():
     import OpenImageIO as oiio
 
     return oiio
+
+
+@contextlib.contextmanager
+def _c_stderr_held(path):
+    """Hold back what C libraries print on file descriptor 2 while reading ``path`` (PNG data only).
+
+    libpng prints its own ``libpng error: ...`` line before OpenImageIO reports
+    the failure, which would put a second line beside our one-line error.  The
+    text is kept in a temporary file and replayed to stderr if the read
+    succeeds; if it fails, the InputError raised says the same thing.  A file is
+    PNG data by its name or its first bytes (a PNG under another name reaches
+    libpng too); other formats are read untouched.  File descriptor 2 belongs to
+    the whole process, so one thread at a time holds it (:data:`_STDERR_LOCK`):
+    PNG reads of concurrent threads take turns.
+    """
+    if not os.path.isfile(path):  # refused by _open; opening a FIFO to look would wait forever
+        yield
+        return
+    try:
+        with open(path, "rb") as f:
+            png = f.read(8) == b"\x89PNG\r\n\x1a\n" or Path(path).suffix.lower() == ".png"
+    except OSError:
+        png = False
+    if not png:
+        yield
+        return
+    with _STDERR_LOCK:
+        try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError):
+            saved = None
+        if saved is None:
+            yield
+            return
+        with _fd2_held(saved):
+            yield
+
+
+@contextlib.contextmanager
+def _fd2_held(saved: int):
+    """Point file descriptor 2 at a temporary file; put ``saved`` back after, replaying the text on success."""
+    ok = False
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+            ok = True
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if ok:
+                held.seek(0)
+                text = held.read()
+                if text:
+                    sys.stderr.write(text.decode("utf-8", "replace"))
 
 
 def _open(path):
@@ -39,14 +102,23 @@ def _open(path):
     except Exception as e:  # OpenImageIO raising instead of returning None
         raise InputError(f"cannot open image ({type(e).__name__}: {e})", path) from None
     if inp is None:
-        msg = (oiio.geterror() or "").strip()
-        raise InputError(f"cannot open image ({msg.splitlines()[0] if msg else 'unreadable or corrupt'})", path)
+        raise InputError(f"cannot open image ({_first_line(oiio.geterror, 'unreadable or corrupt')})", path)
     try:
         _check_spec(inp.spec(), path)
     except BaseException:
         inp.close()
         raise
     return inp
+
+
+def _first_line(geterror, default: str) -> str:
+    """The first line of an OpenImageIO error message; it may quote bytes of the file that are not UTF-8, which
+    the binding cannot decode (a corrupt EXR channel name: found by tests/production/test_fuzz.py)."""
+    try:
+        msg = (geterror() or "").strip()
+    except UnicodeDecodeError:
+        return f"{default}; its error message is not UTF-8 text"
+    return msg.splitlines()[0] if msg else default
 
 
 def _check_spec(spec, path) -> None:
@@ -65,12 +137,13 @@ def _check_spec(spec, path) -> None:
 
 def image_spec(path) -> tuple[int, int, int, str]:
     """``(width, height, channels, format)`` of an image without reading the pixels (header checked)."""
-    inp = _open(path)
-    try:
-        spec = inp.spec()
-        return spec.width, spec.height, spec.nchannels, str(spec.format)
-    finally:
-        inp.close()
+    with _c_stderr_held(path):
+        inp = _open(path)
+        try:
+            spec = inp.spec()
+            return spec.width, spec.height, spec.nchannels, str(spec.format)
+        finally:
+            inp.close()
 
 
 def read_image(path, channels: int | None = None, dtype: str = "float") -> np.ndarray:
@@ -81,19 +154,22 @@ def read_image(path, channels: int | None = None, dtype: str = "float") -> np.nd
     one-channel image is broadcast to RGB and an alpha channel dropped.
     """
     path = os.fspath(path)
-    inp = _open(path)
-    try:
-        spec = inp.spec()
-        names = list(spec.channelnames)
+    with _c_stderr_held(path):
+        inp = _open(path)
         try:
-            data = inp.read_image(0, 0, 0, spec.nchannels, "uint16" if dtype == "uint16" else "float")
-        except Exception as e:  # OpenImageIO raising instead of returning None
-            raise InputError(f"cannot read pixels ({type(e).__name__}: {e})", path) from None
-        if data is None:
-            msg = (inp.geterror() or "").strip()
-            raise InputError(f"cannot read pixels ({msg.splitlines()[0] if msg else 'truncated or corrupt'})", path)
-    finally:
-        inp.close()
+            spec = inp.spec()
+            try:
+                names = list(spec.channelnames)
+            except UnicodeDecodeError:
+                raise InputError("channel names are not UTF-8 text (corrupt header)", path) from None
+            try:
+                data = inp.read_image(0, 0, 0, spec.nchannels, "uint16" if dtype == "uint16" else "float")
+            except Exception as e:  # OpenImageIO raising instead of returning None
+                raise InputError(f"cannot read pixels ({type(e).__name__}: {e})", path) from None
+            if data is None:
+                raise InputError(f"cannot read pixels ({_first_line(inp.geterror, 'truncated or corrupt')})", path)
+        finally:
+            inp.close()
     data = np.asarray(data)
     if data.size != spec.height * spec.width * spec.nchannels:
         raise InputError(f"cannot read pixels (got {data.size} values for a {spec.width}x{spec.height}x"
