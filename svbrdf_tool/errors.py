@@ -16,7 +16,14 @@ class SvbrdfError(Exception):
     def __init__(self, problem: str, path: str | os.PathLike | None = None):
         self.problem = " ".join(str(problem).split())  # keep it on one line
         self.path = None if path is None else os.fspath(path)
-        super().__init__(self.problem if self.path is None else f"{self.path}: {self.problem}")
+        super().__init__(self.problem if self.path is None else f"{_shown(self.path)}: {self.problem}")
+
+
+def _shown(path) -> str:
+    """``path`` for a one-line message: characters that are not printable (a newline in a file name a manifest
+    gives, a lone surrogate) escaped as Python writes them."""
+    path = os.fsdecode(path) if isinstance(path, bytes) else str(path)
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in path)
 
 
 class InputError(SvbrdfError):
