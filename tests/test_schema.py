@@ -27,6 +27,8 @@ from hypothesis import strategies as st  # noqa: E402
 from svbrdf_tool.errors import InputError  # noqa: E402
 from svbrdf_tool.schema import load_schema, read_json, validate, validation_errors  # noqa: E402
 
+from production._util import json_paths as _paths  # noqa: E402  (tests/ is on sys.path)
+
 SCHEMAS = ("device", "scan")
 # every schema the package ships (others may add some): each must be valid and use only keywords we implement
 _PACKAGED = Path(__file__).resolve().parents[1] / "svbrdf_tool" / "schemas"
@@ -251,16 +253,6 @@ FIELD_NAMES = st.one_of(
                      "K", "R", "t", "distortion", "width", "scale", "file", "exposure_s", "sha256", "pattern",
                      "frames", "dark", "sensor", "meta", "cos", "value", "size_mm"]),
 )
-
-
-def _paths(node, prefix=()):
-    yield prefix
-    if isinstance(node, dict):
-        for k, v in node.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            yield from _paths(v, prefix + (i,))
 
 
 def _mutate(data, doc):

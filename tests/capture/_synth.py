@@ -9,6 +9,7 @@ Nothing here uses the simulator.
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,24 @@ def write_scan(
     return doc
 
 
+def tiff_header(width: int, height: int, channels: int = 3, bits: int = 16, sample_format: int = 1) -> bytes:
+    """A little-endian TIFF that claims ``width x height x channels`` samples of ``bits`` bits (SampleFormat
+    ``sample_format``: 1 unsigned, 2 signed, 3 float) but holds only 16 bytes of pixel data."""
+    strip = width * height * channels * max(bits, 1) // 8 & 0xFFFFFFFF
+    entries = [  # tag, type (3 SHORT, 4 LONG), count, value
+        (256, 4, 1, width), (257, 4, 1, height), (258, 3, 1, bits), (259, 3, 1, 1),
+        (262, 3, 1, 2 if channels >= 3 else 1), (273, 4, 1, 8), (277, 3, 1, channels), (278, 4, 1, height),
+        (279, 4, 1, strip), (339, 3, 1, sample_format),
+    ]
+    ifd = struct.pack("<H", len(entries))
+    for tag, typ, count, value in entries:
+        value = struct.pack("<HH", value, 0) if typ == 3 else struct.pack("<I", value)
+        ifd += struct.pack("<HHI", tag, typ, count) + value
+    ifd += struct.pack("<I", 0)
+    data = b"\0" * 16
+    return b"II*\0" + struct.pack("<I", 8 + len(data)) + data + ifd
+
+
 def write_manifest(root: Path, doc: dict) -> None:
     (Path(root) / "scan.json").write_text(json.dumps(doc, indent=1))
 
@@ -89,4 +108,4 @@ def edit_manifest(root: Path, fn) -> dict:
 
 
 __all__ = ["MINI", "CAMERA_PX", "mini_device", "radiance_image", "write_scan", "write_manifest", "edit_manifest",
-           "patterns_sha256"]
+           "tiff_header", "patterns_sha256"]

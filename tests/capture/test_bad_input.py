@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import struct
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ from svbrdf_tool.errors import InputError, MismatchError, SvbrdfError
 from svbrdf_tool.io.images import write_exr, write_png16, write_png8, write_tiff16
 from svbrdf_tool.patterns import save_patterns
 
-from ._synth import CAMERA_PX, edit_manifest, mini_device, radiance_image, write_scan
+from ._synth import CAMERA_PX, edit_manifest, mini_device, radiance_image, tiff_header, write_scan
 
 RES = 32  # texture resolution for the ingest-time cases (small: speed)
 
@@ -94,16 +93,7 @@ def test_eight_bit_frame_refused(scan_dir):
 
 def _huge_tiff(path: Path, width: int, height: int) -> None:
     """A header-only little-endian TIFF claiming width x height x 3 uint16 (no pixel data to speak of)."""
-    entries = [  # tag, type (3 SHORT, 4 LONG), count, value
-        (256, 4, 1, width), (257, 4, 1, height), (258, 3, 1, 16), (259, 3, 1, 1), (262, 3, 1, 2),
-        (273, 4, 1, 8), (277, 3, 1, 3), (278, 4, 1, height), (279, 4, 1, 6 * width * height & 0xFFFFFFFF),
-    ]
-    ifd = struct.pack("<H", len(entries))
-    for tag, typ, count, value in entries:
-        ifd += struct.pack("<HHI", tag, typ, count) + (struct.pack("<HH", value, 0) if typ == 3 else struct.pack("<I", value))
-    ifd += struct.pack("<I", 0)
-    data = b"\0" * 16
-    path.write_bytes(b"II*\0" + struct.pack("<I", 8 + len(data)) + data + ifd)
+    path.write_bytes(tiff_header(width, height))
 
 
 def test_huge_image_refused_before_reading(scan_dir):

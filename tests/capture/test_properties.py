@@ -19,6 +19,8 @@ from hypothesis import strategies as st
 from svbrdf_tool.capture import load_scan, resolve_inside
 from svbrdf_tool.errors import InputError, SvbrdfError
 
+from production._util import json_paths as _paths  # tests/ is on sys.path (pytest prepend import mode)
+
 from ._synth import write_scan
 
 SEGMENTS = st.sampled_from(["a", "b", "frames", "..", ".", "", "out", "in", "C:", "~", "x.tif", "\x00", " ", "..."])
@@ -56,17 +58,6 @@ JSON = st.recursive(
     lambda children: st.lists(children, max_size=3) | st.dictionaries(st.text(max_size=8), children, max_size=3),
     max_leaves=8,
 )
-
-
-def _paths(doc, prefix=()):
-    """Every (path to a value) in a JSON document."""
-    yield prefix
-    if isinstance(doc, dict):
-        for k, v in doc.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(doc, list):
-        for i, v in enumerate(doc):
-            yield from _paths(v, prefix + (i,))
 
 
 @pytest.fixture(scope="module")

@@ -83,6 +83,31 @@ def edit_json(path: Path, fn) -> None:
     Path(path).write_text(json.dumps(doc, indent=1) + "\n")
 
 
+def json_paths(doc, prefix=()):
+    """Every path (tuple of keys and indices) into the JSON document ``doc``, the root ``()`` first."""
+    yield prefix
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from json_paths(v, prefix + (k,))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield from json_paths(v, prefix + (i,))
+
+
+def json_get(doc, path):
+    for k in path:
+        doc = doc[k]
+    return doc
+
+
+def json_set(doc, path, value):
+    """Set the node at ``path`` of ``doc`` to ``value`` (in place); returns the document (``value`` for the root)."""
+    if not path:
+        return value
+    json_get(doc, path[:-1])[path[-1]] = value
+    return doc
+
+
 def frame_path(scan_dir: Path, capture: int, frame: int) -> Path:
     doc = json.loads((Path(scan_dir) / "scan.json").read_text())
     return Path(scan_dir) / doc["captures"][capture]["frames"][frame]["file"]

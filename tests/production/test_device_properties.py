@@ -23,6 +23,10 @@ from svbrdf_tool.device import load_device
 from svbrdf_tool.device.model import Device
 from svbrdf_tool.errors import SvbrdfError
 
+from ._util import json_get as _get
+from ._util import json_paths as _paths
+from ._util import json_set as _set
+
 N_LEDS = 8
 
 JSON = st.recursive(
@@ -60,26 +64,6 @@ def base(tmp_path_factory):
     dev.save(d / "arrays" / "device.json")  # the .npz form
     assert load_device(d / "arrays" / "device.json").n_leds == dev.n_leds
     return d, doc
-
-
-def _paths(doc, prefix=()):
-    yield prefix
-    if isinstance(doc, dict):
-        for k, v in doc.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(doc, list):
-        for i, v in enumerate(doc):
-            yield from _paths(v, prefix + (i,))
-
-
-def _set(doc, path, value):
-    if not path:
-        return value
-    node = doc
-    for k in path[:-1]:
-        node = node[k]
-    node[path[-1]] = value
-    return doc
 
 
 def _loads_or_one_line_error(path: Path):
@@ -156,12 +140,6 @@ def test_keys_deleted_or_added(base, tmp_path, data):
     f = tmp_path / "device.json"
     f.write_text(json.dumps(mutated, allow_nan=True))
     _loads_or_one_line_error(f)
-
-
-def _get(doc, path):
-    for k in path:
-        doc = doc[k]
-    return doc
 
 
 @SETTINGS
