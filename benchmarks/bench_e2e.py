@@ -4,7 +4,7 @@ Runs ``svbrdf-tool reconstruct`` in a child process (so ``ru_maxrss`` is the
 reconstruction's own peak) on a scan and prints the stage timings of its
 report.json, the wall time and the peak RSS.
 
-    nice python benchmarks/bench_e2e.py [--scan examples/brushed/scan] [--resolution 1024]
+    nice python benchmarks/bench_e2e.py [--scan examples/brushed/scan] [--resolution 1024] [--refine both]
 
 The bundled example has a 256 x 256 camera; at --resolution 1024 ingestion
 samples it bilinearly, so ingest is cheaper than with a 1024 x 1024 camera
@@ -34,28 +34,49 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--chunk", type=int, default=8192)
     ap.add_argument("--all-leds", action="store_true", help="pass --all-leds to reconstruct")
+    ap.add_argument("--refine", choices=["off", "on", "both"], default="off",
+                    help="reconstruct without / with --refine, or both one after the other in this run (their ratio)")
     args = ap.parse_args(argv)
+    walls = {}
+    for refine in {"off": [False], "on": [True], "both": [False, True]}[args.refine]:
+        walls[refine] = run_once(args, refine)
+    if len(walls) == 2:
+        print(f"refine on / off: wall {walls[True][0] / walls[False][0]:.2f}x, "
+              f"peak RSS {walls[True][1]:.0f} / {walls[False][1]:.0f} MB")
+
+
+# a child that runs the reconstruction and prints its own children's peak RSS: one figure per run
+_PEAK = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True); "
+         "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)")
+
+
+def run_once(args, refine: bool):
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "recon"
         cmd = [sys.executable, "-m", "svbrdf_tool.cli", "reconstruct", args.scan, "-o", str(out), "--model", args.model,
-               "--resolution", str(args.resolution), "--workers", str(args.workers), "--chunk", str(args.chunk), "-q"]
+               "--resolution", str(args.resolution), "--workers", str(args.workers), "--chunk", str(args.chunk), "-q",
+               "--refine" if refine else "--no-refine"]
         if args.all_leds:
             cmd.append("--all-leds")
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True)
+        done = subprocess.run([sys.executable, "-c", _PEAK, *cmd], check=True, capture_output=True, text=True)
         wall = time.perf_counter() - t0
-        peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        peak_mb = float(done.stdout.strip().splitlines()[-1])
         report = json.loads((out / "report.json").read_text())
     print(f"resolution {args.resolution}^2 ({report['statistics']['valid_texels']} texels), workers {args.workers}, "
-          f"chunk {args.chunk}, {'all LEDs' if args.all_leds else 'sparse LEDs ' + str(report['statistics']['sparse_inference'])}")
+          f"chunk {args.chunk}, refine {'on' if refine else 'off'}, "
+          f"{'all LEDs' if args.all_leds else 'sparse LEDs ' + str(report['statistics']['sparse_inference'])}")
     for k, v in report["timings_s"].items():
         print(f"  {k:<16} {v:9.1f} s")
     n = report["statistics"]["valid_texels"]
     t = report["timings_s"]
     print(f"  inference        {n / t['inference']:9.0f} texels/s")
     print(f"  fitting          {n / t['fitting']:9.0f} texels/s")
-    print(f"wall {wall:.1f} s ({wall / 60:.1f} min), peak RSS of the largest process {peak_mb:.0f} MB")
-
+    res = report["statistics"].get("measurement_residual") or {}
+    if res.get("after"):
+        print(f"  residual         median {100 * res['after']['median']:.2f} %, p90 {100 * res['after']['p90']:.2f} %")
+    print(f"wall {wall:.1f} s ({wall / 60:.1f} min), peak RSS of the largest process {peak_mb:.0f} MB", flush=True)
+    return wall, peak_mb
 
 if __name__ == "__main__":
     main()

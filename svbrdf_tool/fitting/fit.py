@@ -517,6 +517,8 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
         out["residual_before"] = np.where(tot > 0, np.sqrt(np.sum((res * ch) ** 2, 1)) / np.where(tot > 0, tot, 1), 0.0)
         out["residual_after"] = out["residual_before"].copy()
         live = np.flatnonzero(~no_signal & (tot > 0))
+        if cfg.refine is not None:  # texels at the noise floor already explain their photographs
+            live = live[out["residual_before"][live] >= cfg.refine.min_residual]
         if cfg.refine is not None and live.size:
             hi = np.array([np.inf if u is None else float(u) for u in upper])
             r = refine_texels(cfg.refine, rig, ctx.rig_key, ctx.layout, ctx.refine_leds.coarse,

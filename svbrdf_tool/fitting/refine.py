@@ -114,6 +114,9 @@ class RefineConfig:
     fraction of the start's (a clear win: a marginal one often leads the LM into a worse basin)."""
     table_spacing_mm: float = 10.0
     """Node spacing of :class:`PatternGroupTable`."""
+    min_residual: float = 0.015
+    """Texels whose relative measurement residual at the start is below this already explain their
+    photographs to about the noise floor (1-2 % for an HDR capture): they are left as they are."""
 
 
 # ----------------------------------------------------------------------------- the group moments

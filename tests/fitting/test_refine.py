@@ -108,7 +108,7 @@ def test_exact_start_stays_exact_and_residual_is_the_noise_floor(rig32, patterns
 
 def test_fit_lumitexels_with_refinement_is_the_same_with_two_workers(rig32, rig64, patterns):
     p = random_texels(600, 21, max_tilt_deg=30)
-    dg, sp = render(rig64, p, noise=0.05, seed=2)
+    dg, sp = render(rig64, p, noise=0.3, seed=2)  # lumitexels this noisy give a start worth refining
     meas = render_rgb(rig64, p, np.repeat(p["rho_d"][:, None], 3, 1), np.repeat(p["rho_s"][:, None], 3, 1), patterns)
     cfg = FitConfig.refined(chunk=200)
     one = fit_lumitexels(rig32, p["pos"], dg, sp, meas, patterns, workers=1, config=cfg)
@@ -118,5 +118,7 @@ def test_fit_lumitexels_with_refinement_is_the_same_with_two_workers(rig32, rig6
     plain = fit_lumitexels(rig32, p["pos"], dg, sp, meas, patterns, workers=1, config=FitConfig(chunk=200))
     np.testing.assert_array_equal(plain.residual_before, plain.residual_after)
     np.testing.assert_allclose(one.residual_before, plain.residual_before, rtol=1e-5, atol=1e-7)
-    assert one.refined.mean() > 0.5 and not plain.refined.any()
-    assert np.median(one.residual_after) < np.median(plain.residual_after)
+    assert not plain.refined.any()
+    todo = plain.residual_before >= cfg.refine.min_residual  # the others are at the noise floor: left alone
+    assert todo.sum() > 50 and one.refined[todo].mean() > 0.5 and not one.refined[~todo].any()
+    assert np.median(one.residual_after[todo]) < 0.5 * np.median(plain.residual_after[todo])
