@@ -162,7 +162,7 @@ def _metadata(card: dict) -> dict:
 
 def write_package(out_dir, weights: dict, patterns: np.ndarray, *, name: str, device: dict, seed: int,
                   training: dict, overwrite: bool = False, notes: str | None = None,
-                  probe: np.ndarray | None = None) -> dict:
+                  probe: np.ndarray | None = None, inputs=()) -> dict:
     """Build, check and write ``out_dir`` (model.onnx, patterns.npy, card.json); returns the card.
 
     Parameters
@@ -178,6 +178,8 @@ def write_package(out_dir, weights: dict, patterns: np.ndarray, *, name: str, de
         ``wall_time_s``, ``validation`` (see schemas/card.schema.json).
     probe : (M, K) array, optional
         Extra measurements for the self-check (:func:`self_check`).
+    inputs : iterable of (label, path)
+        What ``out_dir`` must not be, contain or lie inside (:func:`svbrdf_tool.safety.check_output`).
     """
     from ..schema import validate
 
@@ -201,7 +203,7 @@ def write_package(out_dir, weights: dict, patterns: np.ndarray, *, name: str, de
                     "size_bytes": len(data)}
     card["training"] = {**card["training"], "export_check": check}
     validate(card, "card", Path(out_dir) / "card.json")
-    with atomic_output_dir(out_dir, marker="card.json", overwrite=overwrite) as tmp:
+    with atomic_output_dir(out_dir, marker="card.json", overwrite=overwrite, inputs=inputs) as tmp:
         tmp = Path(tmp)
         (tmp / "model.onnx").write_bytes(data)
         np.save(tmp / "patterns.npy", p)
@@ -260,11 +262,20 @@ def export_run(run_dir, out_dir, name: str | None = None, overwrite: bool = Fals
     Reads ``model.pt`` + ``model.json`` (``torch.load(weights_only=True)``), ``patterns.npy``,
     ``card.json`` and ``config.json`` of the run; checks that the patterns file equals the
     network's own patterns and the hashes the run recorded.
+
+    ``out_dir`` must not be, contain or lie inside the run, and may replace only what
+    :func:`svbrdf_tool.safety.check_replaceable` allows (docs/production.md, "What an
+    output path may be"); both are checked before the run is read, and again by the
+    atomic output folder.
     """
     from ..patterns import load_patterns
+    from ..safety import check_output, check_replaceable
     from ..training.checkpoint import load_trained_model
     from ..training.models import export_weights
 
+    inputs = [("training run", run_dir)]
+    check_output(out_dir, inputs)
+    check_replaceable(out_dir, "card.json", overwrite)
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise InputError("training run folder not found", run_dir)
@@ -302,7 +313,7 @@ def export_run(run_dir, out_dir, name: str | None = None, overwrite: bool = Fals
     name = name or Path(out_dir).name
     return write_package(out_dir, weights, patterns, name=name, device=device, seed=seed,
                          training=training_provenance(run_card, run_config), overwrite=overwrite,
-                         probe=_device_probe(device, patterns))
+                         probe=_device_probe(device, patterns), inputs=inputs)
 
 
 def _builtin_device(device: dict):

@@ -12,7 +12,8 @@ from ..safety import FILE_RULE_HELP
 @click.command("device-info")
 @click.argument("device", default="builtin:lightstage-12288")
 @click.option("--save", "save_path", type=click.Path(path_type=str),
-              help="Also write the device as JSON + NPZ here. " + FILE_RULE_HELP)
+              help="Also write the device as JSON + NPZ here (never over an existing file: a device file is a "
+                   "calibration). " + FILE_RULE_HELP)
 def command(device, save_path):
     """Print a summary of DEVICE (a preset name like builtin:lightstage-12288, or a device.json)."""
     from pathlib import Path

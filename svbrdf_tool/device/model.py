@@ -9,17 +9,19 @@ name), so two files describing the same device agree.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
 import os
+import uuid
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, OutputError
 from ..schema import read_json, validate
 from .camera import Camera
 
@@ -76,6 +78,9 @@ class Device:
     angular_cos: np.ndarray | None = None
     angular_value: np.ndarray | None = None
     flat_field: np.ndarray | None = None
+    sources: tuple = field(default=(), repr=False)
+    """``(label, path)`` of the device file, LED arrays and flat field this device was read from (none for a
+    preset); :meth:`save` never writes over them (:mod:`svbrdf_tool.safety`)."""
 
     # ------------------------------------------------------------------ counts
     @property
@@ -181,27 +186,55 @@ class Device:
     def save(self, path: str | os.PathLike) -> Path:
         """Write ``path`` (device.json) with the LED arrays in ``<stem>.npz`` beside it.
 
-        A flat field, if any, is written as ``<stem>_flat_field.exr``.
+        A flat field, if any, is written as ``<stem>_flat_field.exr``.  A device file is a
+        calibration, so nothing is ever replaced: refused (:class:`~svbrdf_tool.errors.OutputError`,
+        nothing written) when one of these files already exists (a dangling symlink too), or is,
+        contains or lies inside a file this device was read from (:attr:`sources`).  The files
+        are written under hidden temporary names and renamed into place, device.json last, so
+        a failure leaves none of them.
         """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        npz = path.with_suffix(".npz")
-        np.savez_compressed(
-            npz,
-            positions_mm=self.led_positions_mm,
-            normals=self.led_normals,
-            intensity=self.led_intensity,
-            groups=self.led_groups,
-            panel_rc=self.led_panel_rc,
-        )
-        doc = self.to_json(arrays_file=npz.name)
-        if self.flat_field is not None:
-            from ..io.images import write_exr
+        from ..safety import check_output
 
-            ff = path.with_name(path.stem + "_flat_field.exr")
-            write_exr(ff, self.flat_field)
-            doc["radiometry"]["flat_field"] = ff.name
-        path.write_text(json.dumps(doc, indent=1) + "\n")
+        given, path = path, Path(path)
+        if path.suffix.lower() == ".npz":
+            raise OutputError("a device file's name must not end in .npz: its LED arrays go to <name>.npz beside it",
+                              path)
+        npz = path.with_suffix(".npz")
+        ff = path.with_name(path.stem + "_flat_field.exr") if self.flat_field is not None else None
+        targets = [p for p in (npz, ff, path) if p is not None]  # in the order they are put in place
+        check_output([os.fspath(given), *targets[:-1]], self.sources)  # named as given in a refusal
+        for p in [path, *targets[:-1]]:
+            if os.path.lexists(p):
+                raise OutputError("exists; a device file and its arrays are a calibration and are never replaced "
+                                  "(remove it yourself or choose another name)", p)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OutputError(f"cannot create folder ({e.strerror})", path.parent) from None
+        tag = uuid.uuid4().hex[:8]
+        temps = {p: p.with_name(f".{p.stem}.tmp-{tag}{p.suffix}") for p in targets}  # suffix kept: EXR by name
+        placed = []
+        try:
+            with open(temps[npz], "wb") as f:  # a file object: savez would add ".npz" to a name
+                np.savez_compressed(f, positions_mm=self.led_positions_mm, normals=self.led_normals,
+                                    intensity=self.led_intensity, groups=self.led_groups, panel_rc=self.led_panel_rc)
+            doc = self.to_json(arrays_file=npz.name)
+            if ff is not None:
+                from ..io.images import write_exr
+
+                write_exr(temps[ff], self.flat_field)
+                doc["radiometry"]["flat_field"] = ff.name
+            temps[path].write_text(json.dumps(doc, indent=1) + "\n")
+            for p in targets:
+                os.rename(temps[p], p)
+                placed.append(p)
+        except BaseException as e:
+            for p in [*temps.values(), *placed]:
+                with contextlib.suppress(OSError):
+                    os.unlink(p)
+            if not isinstance(e, OSError):
+                raise
+            raise OutputError(f"cannot write the device file ({e.strerror or e}); nothing was written", path) from None
         return path
 
 
@@ -289,8 +322,10 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
     base_dir = Path(base_dir) if base_dir is not None else Path(".")
     leds = doc["leds"]
     npz = None
+    sources = [] if path is None else [("device file", os.fspath(path))]
     if "arrays" in leds:
         npz_path = _inside(base_dir, leds["arrays"], "leds.arrays", path)
+        sources.append(("device file's arrays", os.fspath(npz_path)))
         if leds.get("count", 0) > MAX_LEDS:
             raise InputError(f"leds.count {leds['count']} exceeds the limit of {MAX_LEDS}", path)
         if not npz_path.is_file():  # missing, a folder, or a FIFO np.load would wait on forever
@@ -352,7 +387,9 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
     if "flat_field" in rad:
         from ..io.images import read_image
 
-        flat = read_image(_inside(base_dir, rad["flat_field"], "radiometry.flat_field", path), channels=3)
+        flat_path = _inside(base_dir, rad["flat_field"], "radiometry.flat_field", path)
+        sources.append(("device file's flat field", os.fspath(flat_path)))
+        flat = read_image(flat_path, channels=3)
         if flat.shape[:2] != (camera.height, camera.width):
             raise InputError(
                 f"radiometry.flat_field is {flat.shape[1]}x{flat.shape[0]}, camera is {camera.width}x{camera.height}",
@@ -374,6 +411,7 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
         angular_cos=ang_cos,
         angular_value=ang_val,
         flat_field=flat,
+        sources=tuple(sources),
     )
 
 

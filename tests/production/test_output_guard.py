@@ -64,13 +64,28 @@ def spell(inp: Path, how: str, tmp_path: Path, inside: str) -> str:
     return str(inp / inside)
 
 
+GUARD = re.compile(r": the output( \(resolved: [^)]*\))? (is|lies inside|contains) the ")
+"""What :func:`svbrdf_tool.safety.check_output` says (another refusal, such as "holds card.json", is not the guard)."""
+
+
 def refused(capfd, tmp_path, out: str, inp, *args) -> str:
     """Run ``svbrdf-tool ARGS``; assert exit 2, the guard's one error line naming ``out`` and ``inp``, nothing changed."""
     before = snapshot(tmp_path)
     code, _, err = run_cli(capfd, *args)
     line = assert_one_line(code, err, out, str(inp))
     assert code == 2, (code, err)
-    assert re.search(r": the output( \(resolved: [^)]*\))? (is|lies inside|contains) the ", line), line
+    assert GUARD.search(line), line
+    assert snapshot(tmp_path) == before, "files under the test folder changed"
+    return line
+
+
+def refused_call(tmp_path, out: str, inp, call) -> str:
+    """The library's form of :func:`refused`: ``call()`` raises the guard's one-line OutputError, nothing changed."""
+    before = snapshot(tmp_path)
+    with pytest.raises(OutputError) as e:
+        call()
+    line = str(e.value)
+    assert "\n" not in line and out in line and str(inp) in line and GUARD.search(line), line
     assert snapshot(tmp_path) == before, "files under the test folder changed"
     return line
 
@@ -184,11 +199,26 @@ def test_svbrdf_save(tmp_path, maps, how):
 
     out = spell(maps, how, tmp_path, "maps")
     sv = SVBRDF.load(maps)
-    before = snapshot(tmp_path)
-    with pytest.raises(OutputError) as e:
-        sv.save(out)
-    assert out in str(e.value) and str(maps) in str(e.value) and "\n" not in str(e.value)
-    assert snapshot(tmp_path) == before
+    refused_call(tmp_path, out, maps, lambda: sv.save(out))
+
+
+@pytest.mark.parametrize("how", SPELLINGS)
+def test_export_run(tmp_path, run_dir, how):
+    """The library's export_run checks its run itself (``inside``: with overwrite it replaced run/checkpoints)."""
+    from svbrdf_tool.export.package import export_run
+
+    out = spell(run_dir, how, tmp_path, "checkpoints")
+    refused_call(tmp_path, out, run_dir, lambda: export_run(run_dir, out, overwrite=True))
+
+
+@pytest.mark.parametrize("how", SPELLINGS)
+def test_device_save(tmp_path, device_file, how):
+    """Device.save never writes over the files the device was read from (``inside``: a path below the file)."""
+    from svbrdf_tool.device import load_device
+
+    out = spell(device_file, how, tmp_path, "copy.json")
+    dev = load_device(device_file)
+    refused_call(tmp_path, out, device_file, lambda: dev.save(out))
 
 
 # ----------------------------------------------------------------------------- other inputs of a call
@@ -295,6 +325,49 @@ def test_a_failed_run_leaves_the_earlier_output_intact(capfd, tmp_path, scan, pr
     assert code == 2
     assert tree_digest(earlier_out) == before
     assert leftovers(earlier_out.parent) == []
+
+
+@pytest.mark.parametrize("there", ["device.json", "device.npz", "dangling link"])
+def test_device_save_never_replaces_a_file(tmp_path, device_file, there):
+    """A device file is a calibration: Device.save (a preset here, read from no file) replaces nothing, not even the
+    .npz alone or a dangling symlink where device.json would go."""
+    from svbrdf_tool.device import load_device
+
+    target = device_file.parent / "device.json"
+    if there == "device.npz":
+        device_file.unlink()
+    elif there == "dangling link":
+        device_file.unlink()
+        device_file.with_suffix(".npz").unlink()
+        target.symlink_to(tmp_path / "elsewhere.json")
+    before = snapshot(tmp_path)
+    with pytest.raises(OutputError, match="never replaced") as e:
+        load_device("builtin:lightstage-mini").save(target)
+    assert str(target.with_suffix(".npz") if there == "device.npz" else target) in str(e.value)
+    assert snapshot(tmp_path) == before
+
+
+def test_device_save_that_fails_leaves_nothing(tmp_path, monkeypatch):
+    """The disk fills while the flat field is written: no .npz, no device.json, no temporary file is left."""
+    import dataclasses
+    import errno
+
+    import numpy as np
+
+    import svbrdf_tool.io.images as images
+    from svbrdf_tool.device import load_device
+
+    mini = load_device("builtin:lightstage-mini")
+    dev = dataclasses.replace(mini, flat_field=np.ones((mini.camera.height, mini.camera.width, 3), np.float32))
+
+    def full(path, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(images, "write_exr", full)
+    (tmp_path / "rig").mkdir()
+    with pytest.raises(OutputError, match="No space left on device"):
+        dev.save(tmp_path / "rig" / "device.json")
+    assert os.listdir(tmp_path / "rig") == []
 
 
 def test_help_states_the_rule(capfd):
