@@ -55,6 +55,14 @@ matrix is well conditioned (condition number at most ``ps_max_condition``); ther
 refinement starts from whichever of ``n_0`` and ``n_ps`` explains the measurements
 better, and the prior is centred on that start.
 
+**Global restart**: a local method cannot leave the basin of a start that is tens of degrees
+off (on the shipped model's brushed metal a quarter of the texels started 30+ degrees away).
+Texels whose residual after the local refinement stays above ``restart_residual`` are scored at
+64 candidate normals spread over 45 degrees around +z with a coarse model (the far-field LEDs
+alone); where the best candidate's coarse cost is below ``restart_gain`` of the current one's,
+the exact all-LED measurements are computed there (one ``pattern_basis`` pass for those texels)
+and the local refinement runs again from it; the lower residual wins (``restarted``).
+
 Status: the refinement never makes a texel's reported residual worse (a step is taken only
 where it lowers the MAP cost, and a texel whose refined relative residual is not below the
 start's keeps the lumitexel fit); ``refined`` flags the texels it changed.
@@ -75,6 +83,7 @@ from .albedo import box_lsq_2
 from .diffuse import GroupLayout, _catmull_rom, covered, lattice
 from .forward import (dlog_specular, gathered_light_geometry, rotation_about_local_axes, specular_local,
                       to_local)
+from .patterned import pattern_basis
 
 LOG_ALPHA_MIN, LOG_ALPHA_MAX = float(np.log(ALPHA_MIN)), float(np.log(ALPHA_MAX))
 
@@ -114,6 +123,12 @@ class RefineConfig:
     fraction of the start's (a clear win: a marginal one often leads the LM into a worse basin)."""
     table_spacing_mm: float = 10.0
     """Node spacing of :class:`PatternGroupTable`."""
+    restart_residual: float = 0.08
+    """Texels whose residual after the local refinement is above this get a global restart."""
+    restart_candidates: int = 64
+    """Candidate normals of the restart (spread over 45 degrees around +z; 0: no restarts)."""
+    restart_gain: float = 0.7
+    """A restart runs where the best candidate's coarse data cost is below this times the current one's."""
     min_residual: float = 0.015
     """Texels whose relative measurement residual at the start is below this already explain their
     photographs to about the noise floor (1-2 % for an HDR capture): they are left as they are."""
@@ -514,23 +529,102 @@ def refine_texels(cfg: RefineConfig, rig: Rig, rig_key: str, layout: GroupLayout
     Returns
     -------
     dict of normal, tangent (N, 3), ax, ay (N,), rho_d, rho_s (N, 3), residual_before,
-    residual_after (N,) (relative RMS measurement residuals), refined (N,) bool, ps_used (N,) bool
+    residual_after (N,) (relative RMS measurement residuals), refined (N,) bool, ps_used (N,) bool,
+    restarted (N,) bool (the global restart, :func:`restart_normals`, gave the result)
     """
+    pos = np.asarray(positions_mm, np.float64)
+    hi = np.asarray(upper, np.float64)
+    far = far_field(rig, rig_key, weights, cfg.far_fraction)
+    once = lambda sl, n, t, a, b, rd, rs, a0_, b0_, ps: _refine_once(
+        cfg, rig, rig_key, layout, coarse, neighbours, far, weights, pos[sl], wo[sl], n, t, a, b, rd, rs,
+        meas[sl], a0_, b0_, hi, ps)
+    r = once(slice(None), normal, tangent, ax, ay, rho_d, rho_s, a0, b0, cfg.photometric_stereo)
+    r["restarted"] = np.zeros(len(r["ax"]), bool)
+    bad = np.flatnonzero(r["residual_after"] > cfg.restart_residual) if cfg.restart_candidates else np.zeros(0, int)
+    if bad.size:
+        n_c, gain = restart_normals(cfg, rig, far, pos[bad], wo[bad], meas[bad], r["normal"][bad], r["tangent"][bad],
+                                    r["ax"][bad], r["ay"][bad], hi, _per_texel_D(rig, rig_key, layout, weights, pos[bad],
+                                                                                  r["normal"][bad], cfg))
+        go = bad[gain]
+        if go.size:
+            frame = _rotate_normal_to(np.stack([r["tangent"][go], np.cross(r["normal"][go], r["tangent"][go]),
+                                                r["normal"][go]], -1), n_c[gain])
+            ca, cb = pattern_basis(rig, pos[go], frame, r["ax"][go], r["ay"][go], weights)
+            K = meas.shape[1]
+            ca, cb = _per_channel(ca, K), _per_channel(cb, K)
+            r2 = once(go, frame[:, :, 2], frame[:, :, 0], r["ax"][go], r["ay"][go], r["rho_d"][go], r["rho_s"][go],
+                      ca, cb, False)
+            won = r2["residual_after"] < r["residual_after"][go]
+            idx = go[won]
+            for k in ("normal", "tangent", "ax", "ay", "rho_d", "rho_s", "residual_after"):
+                r[k][idx] = r2[k][won]
+            r["refined"][idx] = True
+            r["restarted"][idx] = True
+    return r
+
+
+def _per_texel_D(rig, rig_key, layout, weights, pos, normal, cfg):
+    return diffuse_jacobian(rig, rig_key, layout, weights, pos, normal, cfg.table_spacing_mm)
+
+
+def candidate_normals(n: int, max_tilt_deg: float) -> np.ndarray:
+    """(n, 3) unit normals spread evenly (a Fibonacci spiral) over the cap within ``max_tilt_deg`` of +z."""
+    k = np.arange(n) + 0.5
+    cos_t = 1 - (1 - np.cos(np.radians(max_tilt_deg))) * k / n
+    phi = np.pi * (1 + 5 ** 0.5) * k
+    sin_t = np.sqrt(1 - cos_t ** 2)
+    return np.stack([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t], -1)
+
+
+def restart_normals(cfg: RefineConfig, rig: Rig, far: "FarField", pos, wo, meas, normal, tangent, ax, ay, hi, D):
+    """For texels the local refinement left far from their photographs: ``(n_best (N, 3), gain (N,) bool)``.
+
+    Every candidate normal (:func:`candidate_normals`, and the current one) is scored by the data
+    cost of a coarse model (the specular term on the far-field LEDs alone, each with its cell's summed
+    weights; the diffuse term ``D n``; albedos projected); ``gain`` where the best candidate's cost is
+    below ``restart_gain`` times the current normal's.
+    """
+    N, K = meas.shape[0], meas.shape[1]
+    meas_t = np.asarray(meas, np.float64).transpose(0, 2, 1)
+    scale = np.max(np.abs(meas_t), axis=-1, keepdims=True)
+    s = cfg.sigma_rel * np.abs(meas_t) + cfg.floor * scale
+    w = np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0) ** 2, 0.0)
+    wi, g = gathered_light_geometry(rig, pos, np.ascontiguousarray(np.broadcast_to(far.leds[None], (N, far.leds.size))))
+    cands = np.concatenate([normal[:, None, :], np.broadcast_to(candidate_normals(cfg.restart_candidates, 45.0)[None],
+                                                                (N, cfg.restart_candidates, 3))], 1)
+    frame0 = np.stack([tangent, np.cross(normal, tangent), normal], -1)
+    cost = np.empty((N, cands.shape[1]))
+    for c in range(cands.shape[1]):
+        frame = _rotate_normal_to(frame0, cands[:, c])
+        wo_loc = np.einsum("nji,nj->ni", frame, wo)
+        spec = specular_local(to_local(frame, wi), wo_loc, g, ax.astype(np.float32), ay.astype(np.float32))
+        B = _per_channel((spec @ far.weights).astype(np.float64), K)
+        A = _per_channel(np.einsum("njc,nc->nj", D, cands[:, c]), K)
+        A = np.where((wo_loc[:, 2] > 0)[:, None, None], np.maximum(A, 0), 0.0)
+        rd, rs = _albedos(A, B, meas_t, w, hi)
+        r = meas_t - rd[..., None] * A - rs[..., None] * B
+        cost[:, c] = np.sum(w * r * r, axis=(1, 2))
+    best = np.argmin(cost, axis=1)
+    gain = cost[np.arange(N), best] < cfg.restart_gain * cost[:, 0]
+    return cands[np.arange(N), best], gain & (best > 0)
+
+
+def _refine_once(cfg: RefineConfig, rig: Rig, rig_key: str, layout: GroupLayout, coarse, neighbours, far, weights,
+                 positions_mm, wo, normal, tangent, ax, ay, rho_d, rho_s, meas, a0, b0, hi, photometric: bool) -> dict:
+    """One local MAP refinement from ``(normal, tangent, ax, ay)`` (the prior's centre); see :func:`refine_texels`."""
     N = positions_mm.shape[0]
     meas_t = np.asarray(meas, np.float64).transpose(0, 2, 1)  # (N, 3, K)
     pos = np.asarray(positions_mm, np.float64)
     frame0 = np.stack([tangent, np.cross(normal, tangent), normal], -1).astype(np.float64)
     D = diffuse_jacobian(rig, rig_key, layout, weights, pos, normal, cfg.table_spacing_mm)
     wo_loc0 = np.einsum("nji,nj->ni", frame0, wo)
-    lobe = lobe_set(rig, coarse, neighbours[:, :cfg.k_leds], far_field(rig, rig_key, weights, cfg.far_fraction),
-                    weights, pos, wo_loc0, frame0, ax, ay)
-    hi = np.asarray(upper, np.float64)
+    lobe = lobe_set(rig, coarse, neighbours[:, :cfg.k_leds], far, weights, pos, wo_loc0, frame0, ax, ay)
     prob = _Problem(cfg, meas_t, a0, b0, D, lobe, wo, frame0, np.asarray(ax, np.float64), np.asarray(ay, np.float64),
                     hi)
     st = _State(frame0.copy(), np.log(ax).astype(np.float64), np.log(ay).astype(np.float64), np.zeros((N, 3)))
     start = prob.evaluate(st, derivatives=False)
     ps_used = np.zeros(N, bool)
-    if cfg.photometric_stereo:
+    if photometric:
         n_ps, usable = photometric_stereo(prob, st, start["rho_s"])
         idx = np.flatnonzero(usable)
         if idx.size:
