@@ -247,6 +247,10 @@ def training_provenance(run_card: dict, run_config: dict | None) -> dict:
     if ae_phase.get("reused_from"):  # the AE was trained by another command (train --phase ae)
         out["ae_command"] = str(ae_phase.get("command") or "")
         out["ae_run"] = str(ae_phase["reused_from"])
+    main_phase = (run_card.get("phases") or {}).get("main") or {}
+    if main_phase.get("init_from"):  # warm-started (train --init-from) from another run's network
+        out["init_command"] = str(main_phase.get("init_command") or "")
+        out["init_run"] = str(main_phase["init_from"])
     if "gating" in run_card:
         out["gating"] = run_card["gating"]
     if "val_seed" in val:
