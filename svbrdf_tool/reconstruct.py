@@ -32,11 +32,21 @@ DEFAULT_MODEL_ENV = "SVBRDF_TOOL_MODEL"
 
 
 def default_model_dir() -> Path:
-    """The model used when none is given: ``$SVBRDF_TOOL_MODEL``, else the repository's ``models/default``."""
+    """The model used when none is given (docs/conventions.md, "Default model").
+
+    ``$SVBRDF_TOOL_MODEL`` when set; else the copy a wheel installs with the package
+    (``svbrdf_tool/models/default``, package data); else a source checkout's
+    ``models/default``.  Raises :class:`InputError` naming ``--model`` when neither exists.
+    """
     env = os.environ.get(DEFAULT_MODEL_ENV)
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[1] / "models" / "default"
+    here = Path(__file__).resolve().parent
+    for candidate in (here / "models" / "default", here.parent / "models" / "default"):
+        if (candidate / "card.json").is_file():
+            return candidate
+    raise InputError(f"no default model: pass --model DIR or set ${DEFAULT_MODEL_ENV} (neither {here / 'models' / 'default'} "
+                     f"nor a source checkout's models/default exists)")
 
 
 @dataclass(frozen=True)
