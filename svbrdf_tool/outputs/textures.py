@@ -102,9 +102,9 @@ def anisotropy_from_alphas(ax, ay):
     [0, 1] for alphas in (0, 1]; ``x_is_larger`` is True where ``ax >= ay`` (the anisotropy
     direction is then the tangent, else the bitangent).
 
-    >>> r, s, x = anisotropy_from_alphas(0.04, 0.25)
-    >>> round(float(r), 6), round(float(s), 6), bool(x)
-    (0.2, 0.46875, False)
+    >>> r, s, x = anisotropy_from_alphas(0.04, 0.25)  # s^2 = (0.25 - 0.04) / (1 - 0.04) = 0.21875
+    >>> round(float(r), 6), round(float(s), 6), round(float(s * s), 6), bool(x)
+    (0.2, 0.467707, 0.21875, False)
     """
     ax = np.asarray(ax, np.float64)
     ay = np.asarray(ay, np.float64)
@@ -118,7 +118,9 @@ def anisotropy_from_alphas(ax, ay):
 def alphas_from_anisotropy(roughness, strength):
     """Inverse of :func:`anisotropy_from_alphas`: ``(a_min, a_max)`` (glTF's alpha_b, alpha_t).
 
-    >>> [round(float(a), 6) for a in alphas_from_anisotropy(0.2, 0.46875)]
+    KHR_materials_anisotropy's ``alpha_t = mix(r^2, 1, s^2)``, ``alpha_b = r^2``:
+
+    >>> [round(float(a), 6) for a in alphas_from_anisotropy(0.2, np.sqrt(0.21875))]
     [0.04, 0.25]
     """
     r2 = np.asarray(roughness, np.float64) ** 2
