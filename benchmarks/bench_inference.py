@@ -145,8 +145,8 @@ def main(argv=None):
     import onnxruntime as ort
 
     from svbrdf_tool.export.graph import build_model
-    from svbrdf_tool.export.hostside import (HostSideRouting, build_all_experts_model, build_lowrank_model,
-                                             flop_counts, lowrank_factors)
+    from hostside import (HostSideRouting, build_all_experts_model, build_lowrank_model,
+                          flop_counts, lowrank_factors)
     from svbrdf_tool.inference.session import session_options
 
     rng = np.random.default_rng(0)
@@ -191,7 +191,7 @@ def main(argv=None):
         try:
             import torch
 
-            from svbrdf_tool.export.hostside import torch_model_from_weights
+            from hostside import torch_model_from_weights
 
             torch.set_num_threads(args.threads)
             net = torch_model_from_weights(w)

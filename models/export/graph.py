@@ -28,6 +28,13 @@ The loop accumulates into sequences and scatters once after the loop; carrying a
 [N, D] tensor through the loop was measured much slower (ONNX Runtime copies a
 loop-carried tensor every iteration).  The If guard skips empty experts (cheap
 small batches).
+
+The graph is put together from public building blocks, each adding its nodes to a
+:class:`GraphBuilder`: :func:`add_normalisation`, :func:`add_gating`,
+:func:`add_decoder_bank`, :func:`add_latent_transform`, and below them
+:func:`add_mlp` and :func:`add_specular`.  :func:`build_model` composes them into the
+one graph; benchmarks/hostside.py composes them into the comparison variants
+(host-side routing, all experts, a low-rank last layer).
 """
 
 from __future__ import annotations
@@ -112,9 +119,11 @@ def check_weights(w: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- builder
+# Each add_* function appends its nodes (and initializers) to a GraphBuilder and returns the
+# names of the tensors it produced.
 
 
-class _Graph:
+class GraphBuilder:
     """Accumulates nodes and initializers with unique names."""
 
     def __init__(self, prefix=""):
@@ -138,7 +147,7 @@ class _Graph:
         return outs[0] if n_out == 1 else outs
 
 
-def _mlp(g: _Graph, x, weight_names, slope):
+def add_mlp(g: GraphBuilder, x, weight_names, slope):
     """Chain of Gemm (+ LeakyRelu on all but the last) over (W, b) initializer names."""
     for i, (W, b) in enumerate(weight_names):
         x = g.op("Gemm", [x, W, b], "gemm")
@@ -147,7 +156,7 @@ def _mlp(g: _Graph, x, weight_names, slope):
     return x
 
 
-def _log1p(g: _Graph, v):
+def _log1p(g: GraphBuilder, v):
     """Accurate log1p for v >= 0: log(u) * v / (u - 1) with u = 1 + v, and v where u == 1."""
     one = g.const(g.name("one"), np.float32(1))
     u = g.op("Add", [v, one], "u")
@@ -157,7 +166,7 @@ def _log1p(g: _Graph, v):
     return g.op("Where", [g.op("Equal", [d, zero]), v, ratio], "log1p")
 
 
-def _expm1_of_double(g: _Graph, a):
+def _expm1_of_double(g: GraphBuilder, a):
     """expm1(2 a) = tanh(a) (exp(a)^2 + 1), accurate to ~5e-7 relative for every a (no cancellation).
 
     ``exp(y) - 1`` in float32 loses everything below 6e-8 absolute (a specular
@@ -172,12 +181,12 @@ def _expm1_of_double(g: _Graph, a):
     return g.op("Mul", [t, u1], "specular_expm1")
 
 
-def _specular(g: _Graph, h, W, b):
+def add_specular(g: GraphBuilder, h, W, b):
     """expm1(h W + b): a Gemm with alpha = beta = 1/2 gives a = y / 2 exactly (power-of-two scaling)."""
     return _expm1_of_double(g, g.op("Gemm", [h, W, b], "specular_y", alpha=0.5, beta=0.5))
 
 
-def _gating(g: _Graph, x, w, N1):
+def add_gating(g: GraphBuilder, x, w, N1):
     """Returns (expert [N] int64, gate [N] float32)."""
     slope = w["leaky_slope"]
     n = w["n_experts"]
@@ -191,7 +200,7 @@ def _gating(g: _Graph, x, w, N1):
     p = None
     for j, sub in enumerate(w["gating"]):
         names = [(g.const(f"gating.{j}.{i}.W", W), g.const(f"gating.{j}.{i}.b", b)) for i, (W, b) in enumerate(sub)]
-        gj = g.op("Sigmoid", [_mlp(g, x, names, slope)], f"g{j}")  # [N, 1]
+        gj = g.op("Sigmoid", [add_mlp(g, x, names, slope)], f"g{j}")  # [N, 1]
         notg = g.op("Sub", [one, gj], f"not_g{j}")
         if p is None:
             p = g.op("Concat", [notg, gj], "pr", axis=1)
@@ -202,7 +211,7 @@ def _gating(g: _Graph, x, w, N1):
     return expert, gate
 
 
-def _decoder_bank(g: _Graph, x, expert, w, N1):
+def add_decoder_bank(g: GraphBuilder, x, expert, w, N1):
     """Top-1 routed decoders: latent [N, D]."""
     slope = w["leaky_slope"]
     n, D = w["n_experts"], w["latent_dim"]
@@ -216,7 +225,7 @@ def _decoder_bank(g: _Graph, x, expert, w, N1):
     if n == 1:
         sq = [(g.op("Squeeze", [W, g.const(g.name("ax0"), np.array([0], np.int64))]),
                g.op("Squeeze", [b, g.const(g.name("ax0"), np.array([0], np.int64))])) for W, b in stacked]
-        return _mlp(g, x, sq, slope)
+        return add_mlp(g, x, sq, slope)
 
     zero_i = g.const("bank.zero", np.array(0, np.int64))
     one_i = g.const("bank.one", np.array(1, np.int64))
@@ -225,7 +234,7 @@ def _decoder_bank(g: _Graph, x, expert, w, N1):
 
     # ---- the If(then) branch: run decoder e on its rows, append to the sequences
     it, cond_in, seq_z_in, seq_i_in = "loop.e", "loop.cond_in", "loop.seq_z_in", "loop.seq_i_in"
-    t = _Graph("then.")
+    t = GraphBuilder("then.")
     idx_then = "body.idx"
     h = t.op("Gather", [x, idx_then], "rows", axis=0)
     for i, (Wn, bn) in enumerate(stacked):
@@ -240,7 +249,7 @@ def _decoder_bank(g: _Graph, x, expert, w, N1):
         t.nodes, "then_run_expert", [],
         [helper.make_tensor_sequence_value_info(seq_z_t, TensorProto.FLOAT, None),
          helper.make_tensor_sequence_value_info(seq_i_t, TensorProto.INT64, None)])
-    e_ = _Graph("else.")
+    e_ = GraphBuilder("else.")
     seq_z_e = e_.op("Identity", [seq_z_in], "seq_z")
     seq_i_e = e_.op("Identity", [seq_i_in], "seq_i")
     else_graph = helper.make_graph(
@@ -249,7 +258,7 @@ def _decoder_bank(g: _Graph, x, expert, w, N1):
          helper.make_tensor_sequence_value_info(seq_i_e, TensorProto.INT64, None)])
 
     # ---- the Loop body
-    body = _Graph("body.")
+    body = GraphBuilder("body.")
     mask = body.op("Equal", [expert, it], "mask")
     body.nodes.append(helper.make_node("Compress", [row_ids, mask], [idx_then], axis=0, name="body.compress"))
     count = body.op("Size", [idx_then], "count")
@@ -281,7 +290,7 @@ def _decoder_bank(g: _Graph, x, expert, w, N1):
     return g.op("ScatterND", [zeros, i_rows, z_rows], "latent")
 
 
-def _latent_transform(g: _Graph, z, w, specular_leds: bool):
+def add_latent_transform(g: GraphBuilder, z, w, specular_leds: bool):
     """(diffuse [N, G], specular [N, L or M])."""
     slope = w["leaky_slope"]
     G = w["n_groups"]
@@ -289,23 +298,23 @@ def _latent_transform(g: _Graph, z, w, specular_leds: bool):
     names = [(g.const(f"latent.{i}.W", W), g.const(f"latent.{i}.b", b)) for i, (W, b) in enumerate(layers[:-1])]
     h = z
     if names:  # hidden layers: each followed by LeakyRelu
-        h = g.op("LeakyRelu", [_mlp(g, z, names, slope)], "act", alpha=slope)
+        h = g.op("LeakyRelu", [add_mlp(g, z, names, slope)], "act", alpha=slope)
     i = len(layers) - 1
     W, b = layers[-1]
     Wd, bd = g.const(f"latent.{i}.W_diffuse", W[:, :G]), g.const(f"latent.{i}.b_diffuse", b[:G])
     Ws, bs = g.const(f"latent.{i}.W_specular", W[:, G:]), g.const(f"latent.{i}.b_specular", b[G:])
     diffuse = g.op("Gemm", [h, Wd, bd], "diffuse_y")
     if not specular_leds:
-        return diffuse, _specular(g, h, Ws, bs)
+        return diffuse, add_specular(g, h, Ws, bs)
     # If(specular_leds is empty): all LEDs, else only the listed ones (columns gathered).
-    t = _Graph("all_leds.")
-    y_all = _specular(t, h, Ws, bs)
+    t = GraphBuilder("all_leds.")
+    y_all = add_specular(t, h, Ws, bs)
     then_graph = helper.make_graph(t.nodes, "all_leds", [], [helper.make_tensor_value_info(y_all, TensorProto.FLOAT, None)],
                                    t.inits)
-    s = _Graph("some_leds.")
+    s = GraphBuilder("some_leds.")
     Wsub = s.op("Gather", [Ws, INPUT_SPECULAR_LEDS], "W_sub", axis=1)
     bsub = s.op("Gather", [bs, INPUT_SPECULAR_LEDS], "b_sub", axis=0)
-    y_sub = _specular(s, h, Wsub, bsub)
+    y_sub = add_specular(s, h, Wsub, bsub)
     else_graph = helper.make_graph(s.nodes, "some_leds", [], [helper.make_tensor_value_info(y_sub, TensorProto.FLOAT, None)],
                                    s.inits)
     empty = g.op("Equal", [g.op("Size", [INPUT_SPECULAR_LEDS]), g.const("leds.zero", np.array(0, np.int64))], "all")
@@ -313,7 +322,7 @@ def _latent_transform(g: _Graph, z, w, specular_leds: bool):
     return diffuse, spec
 
 
-def _normalise(g: "_Graph", w):
+def add_normalisation(g: GraphBuilder, w):
     """Input normalisation of the contract (step 1): ``x`` and the row count ``N1`` [1]."""
     v = g.op("Mul", [g.op("Relu", [INPUT_MEASUREMENTS]), g.const("in_scale", w["in_scale"])], "scaled")
     x = g.op("Div", [g.op("Sub", [_log1p(g, v), g.const("in_mean", w["in_mean"])]), g.const("in_std", w["in_std"])],
@@ -341,7 +350,7 @@ def build_model(weights: dict, metadata: dict | None = None, specular_leds: bool
     """
     w = check_weights(weights)
     K, G, L = w["n_patterns"], w["n_groups"], w["n_leds"]
-    g = _Graph()
+    g = GraphBuilder()
     inputs = [helper.make_tensor_value_info(INPUT_MEASUREMENTS, TensorProto.FLOAT, ["N", K])]
     if w["use_position"]:
         inputs.append(helper.make_tensor_value_info(INPUT_POSITION, TensorProto.FLOAT, ["N", 3]))
@@ -350,11 +359,11 @@ def build_model(weights: dict, metadata: dict | None = None, specular_leds: bool
         g.const(INPUT_SPECULAR_LEDS, np.zeros(0, np.int64))  # the default: all LEDs
 
     # 1. normalisation
-    x, N1 = _normalise(g, w)
+    x, N1 = add_normalisation(g, w)
     # 2. gating, 3. routed decoder bank, 4. latent transform
-    expert, gate = _gating(g, x, w, N1)
-    z = _decoder_bank(g, x, expert, w, N1)
-    diffuse, specular = _latent_transform(g, z, w, specular_leds)
+    expert, gate = add_gating(g, x, w, N1)
+    z = add_decoder_bank(g, x, expert, w, N1)
+    diffuse, specular = add_latent_transform(g, z, w, specular_leds)
     for src, dst in zip((diffuse, specular, expert, gate), OUTPUTS):
         g.nodes.append(helper.make_node("Identity", [src], [dst], name=f"out_{dst}"))
     outputs = [

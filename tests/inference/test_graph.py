@@ -211,3 +211,23 @@ def test_expm1_is_accurate_for_small_and_large_values():
     out = _run(sess, np.ones((1, 1), np.float32))
     yy = (np.float32(np.log1p(1.0)) * w["latent"][0][0][0, 1:]).astype(np.float64)
     np.testing.assert_allclose(out["specular"][0], np.expm1(yy), rtol=2e-6)
+
+
+def test_the_exporter_imports_no_private_names():
+    """models/export/ uses only the public names of the modules it imports (its own included)."""
+    import ast
+    from pathlib import Path
+
+    export = Path(__file__).resolve().parents[2] / "models" / "export"
+    files = sorted(export.glob("*.py"))
+    assert {f.name for f in files} >= {"__init__.py", "graph.py", "package.py", "probe.py"}
+    private = []
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text(), str(f))):
+            if isinstance(node, ast.ImportFrom):
+                private += [f"{f.name}:{node.lineno} {a.name}" for a in node.names
+                            if a.name.startswith("_") and a.name != "__version__"]
+            elif isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+                if isinstance(node.value, ast.Name) and node.value.id not in ("self", "cls"):
+                    private.append(f"{f.name}:{node.lineno} {node.value.id}.{node.attr}")
+    assert not private, private

@@ -1,6 +1,9 @@
-"""The benchmark's comparison variants compute the same function as the one graph."""
+"""The benchmark's comparison variants (benchmarks/hostside.py) compute the same function as the one graph."""
 
 from __future__ import annotations
+
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,8 +13,9 @@ pytest.importorskip("onnx")
 
 from contract_reference import random_measurements, random_weights, reference_forward, relative_error  # noqa: E402
 from svbrdf_tool.export.graph import check_model  # noqa: E402
-from svbrdf_tool.export.hostside import (HostSideRouting, build_all_experts_model, build_routed_model,  # noqa: E402
-                                         flop_counts)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))  # hostside: a benchmark module, not shipped
+from hostside import HostSideRouting, build_all_experts_model, build_routed_model, flop_counts  # noqa: E402
 
 RTOL_LUMITEXEL = 1e-4  # float32 ONNX Runtime vs float64 reference
 
@@ -56,7 +60,7 @@ def test_flop_counts():
 
 def test_torch_model_from_weights():
     torch = pytest.importorskip("torch")
-    from svbrdf_tool.export.hostside import torch_model_from_weights
+    from hostside import torch_model_from_weights
 
     rng = np.random.default_rng(12)
     w = random_weights(rng, n=4)

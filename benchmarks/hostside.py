@@ -1,4 +1,6 @@
-"""Comparison variants of the one graph, for benchmarks/bench_inference.py and tests.
+"""Comparison variants of the one graph, for benchmarks/bench_inference.py (and its test,
+tests/inference/test_hostside.py).  They are composed from the public building blocks of
+svbrdf_tool.export.graph (models/export/graph.py); nothing here ships in the package.
 
 - :class:`HostSideRouting`: the same network as three kinds of graphs in ONNX Runtime
   -- normalisation + gating (-> x, expert, gate), one decoder graph per expert (run
@@ -21,8 +23,9 @@ from __future__ import annotations
 import numpy as np
 from onnx import TensorProto, helper
 
-from .graph import (_normalise, INPUT_MEASUREMENTS, INPUT_POSITION, IR_VERSION, OPSET, OUTPUTS, _decoder_bank, _gating,
-                    _Graph, _latent_transform, _mlp, _specular, check_weights)
+from svbrdf_tool.export.graph import (INPUT_MEASUREMENTS, INPUT_POSITION, IR_VERSION, OPSET, OUTPUTS, GraphBuilder,
+                                     add_decoder_bank, add_gating, add_latent_transform, add_mlp, add_normalisation,
+                                     add_specular, check_weights)
 
 
 def flop_counts(weights: dict) -> dict:
@@ -38,13 +41,11 @@ def flop_counts(weights: dict) -> dict:
             "top1": gating + dec + lat, "all_experts": gating + w["n_experts"] * dec + lat}
 
 
-def _model(g: _Graph, name, inputs, outputs):
+def _model(g: GraphBuilder, name, inputs, outputs):
     graph = helper.make_graph(g.nodes, name, inputs, outputs, g.inits)
     m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="svbrdf-tool")
     m.ir_version = IR_VERSION
     return m
-
-
 
 
 def _inputs(w):
@@ -64,9 +65,9 @@ def _outputs(w):
 def build_gating_model(weights: dict):
     """measurements (+ position) -> ``x`` [N, K(+3)], ``expert`` [N], ``gate`` [N]."""
     w = check_weights(weights)
-    g = _Graph()
-    x, N1 = _normalise(g, w)
-    expert, gate = _gating(g, x, w, N1)
+    g = GraphBuilder()
+    x, N1 = add_normalisation(g, w)
+    expert, gate = add_gating(g, x, w, N1)
     for src, dst in ((x, "x"), (expert, "expert"), (gate, "gate")):
         g.nodes.append(helper.make_node("Identity", [src], [dst], name=f"out_{dst}"))
     n_in = w["n_patterns"] + (3 if w["use_position"] else 0)
@@ -79,9 +80,9 @@ def build_gating_model(weights: dict):
 def build_decoder_model(weights: dict, e: int):
     """Decoder ``e`` alone: ``x`` [M, K(+3)] -> ``z`` [M, D]."""
     w = check_weights(weights)
-    g = _Graph()
+    g = GraphBuilder()
     names = [(g.const(f"dec.{i}.W", W), g.const(f"dec.{i}.b", b)) for i, (W, b) in enumerate(w["decoders"][e])]
-    z = _mlp(g, "x", names, w["leaky_slope"])
+    z = add_mlp(g, "x", names, w["leaky_slope"])
     g.nodes.append(helper.make_node("Identity", [z], ["z"], name="out_z"))
     n_in = w["n_patterns"] + (3 if w["use_position"] else 0)
     return _model(g, f"decoder_{e}", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["M", n_in])],
@@ -91,8 +92,8 @@ def build_decoder_model(weights: dict, e: int):
 def build_latent_model(weights: dict):
     """The shared latent transform: ``z`` [N, D] -> ``diffuse`` [N, G], ``specular`` [N, L]."""
     w = check_weights(weights)
-    g = _Graph()
-    d, s = _latent_transform(g, "z", w, specular_leds=False)
+    g = GraphBuilder()
+    d, s = add_latent_transform(g, "z", w, specular_leds=False)
     g.nodes.append(helper.make_node("Identity", [d], ["diffuse"], name="out_diffuse"))
     g.nodes.append(helper.make_node("Identity", [s], ["specular"], name="out_specular"))
     return _model(g, "latent_transform", [helper.make_tensor_value_info("z", TensorProto.FLOAT, ["N", w["latent_dim"]])],
@@ -102,9 +103,9 @@ def build_latent_model(weights: dict):
 def build_all_experts_model(weights: dict):
     """One graph computing all n decoders for every row, then the top-1 latent and the latent transform."""
     w = check_weights(weights)
-    g = _Graph()
-    x, N1 = _normalise(g, w)
-    expert, gate = _gating(g, x, w, N1)
+    g = GraphBuilder()
+    x, N1 = add_normalisation(g, w)
+    expert, gate = add_gating(g, x, w, N1)
     decs = w["decoders"]
     h = x
     for i in range(len(decs[0])):
@@ -116,7 +117,7 @@ def build_all_experts_model(weights: dict):
     zt = g.op("Transpose", [h], "z_all", perm=[1, 0, 2])  # [N, n, D]
     idx = g.op("Unsqueeze", [expert, g.const("ax1", np.array([1], np.int64))], "expert_idx")  # [N, 1]
     z = g.op("GatherND", [zt, idx], "z", batch_dims=1)  # [N, D]
-    d, s = _latent_transform(g, z, w, specular_leds=False)
+    d, s = add_latent_transform(g, z, w, specular_leds=False)
     for src, dst in zip((d, s, expert, gate), OUTPUTS):
         g.nodes.append(helper.make_node("Identity", [src], [dst], name=f"out_{dst}"))
     return _model(g, "all_experts", _inputs(w), _outputs(w))
@@ -125,11 +126,11 @@ def build_all_experts_model(weights: dict):
 def build_routed_model(weights: dict):
     """The one graph without the ``specular_leds`` input (same routing as the shipped graph)."""
     w = check_weights(weights)
-    g = _Graph()
-    x, N1 = _normalise(g, w)
-    expert, gate = _gating(g, x, w, N1)
-    z = _decoder_bank(g, x, expert, w, N1)
-    d, s = _latent_transform(g, z, w, specular_leds=False)
+    g = GraphBuilder()
+    x, N1 = add_normalisation(g, w)
+    expert, gate = add_gating(g, x, w, N1)
+    z = add_decoder_bank(g, x, expert, w, N1)
+    d, s = add_latent_transform(g, z, w, specular_leds=False)
     for src, dst in zip((d, s, expert, gate), OUTPUTS):
         g.nodes.append(helper.make_node("Identity", [src], [dst], name=f"out_{dst}"))
     return _model(g, "routed", _inputs(w), _outputs(w))
@@ -148,18 +149,18 @@ def build_lowrank_model(weights: dict, rank: int):
     """The routed graph with the last layer's specular part replaced by its rank-``rank`` factorisation."""
     w = check_weights(weights)
     A, B, _ = lowrank_factors(w, rank)
-    g = _Graph()
-    x, N1 = _normalise(g, w)
-    expert, gate = _gating(g, x, w, N1)
-    z = _decoder_bank(g, x, expert, w, N1)
+    g = GraphBuilder()
+    x, N1 = add_normalisation(g, w)
+    expert, gate = add_gating(g, x, w, N1)
+    z = add_decoder_bank(g, x, expert, w, N1)
     slope, G = w["leaky_slope"], w["n_groups"]
     layers = w["latent"]
     names = [(g.const(f"latent.{i}.W", W), g.const(f"latent.{i}.b", b)) for i, (W, b) in enumerate(layers[:-1])]
-    h = g.op("LeakyRelu", [_mlp(g, z, names, slope)], "act", alpha=slope) if names else z
+    h = g.op("LeakyRelu", [add_mlp(g, z, names, slope)], "act", alpha=slope) if names else z
     W, b = layers[-1]
     d = g.op("Gemm", [h, g.const("Wd", W[:, :G]), g.const("bd", b[:G])], "diffuse_y")
     t = g.op("MatMul", [h, g.const("A", A)], "specular_y_lowrank")
-    s = _specular(g, t, g.const("B", B), g.const("bs", b[G:]))
+    s = add_specular(g, t, g.const("B", B), g.const("bs", b[G:]))
     for src, dst in zip((d, s, expert, gate), OUTPUTS):
         g.nodes.append(helper.make_node("Identity", [src], [dst], name=f"out_{dst}"))
     return _model(g, f"lowrank_{rank}", _inputs(w), _outputs(w))
@@ -203,7 +204,7 @@ def torch_model_from_weights(weights: dict):
     """
     import torch
 
-    from ..training.models import BN_EPS, Arch, CaptureNet
+    from svbrdf_tool.training.models import BN_EPS, Arch, CaptureNet
 
     w = check_weights(weights)
     dec_hidden = tuple(W.shape[1] for W, _ in w["decoders"][0][:-1])
