@@ -7,7 +7,7 @@
   instead of comparing against them (goldens change only on purpose).  Stored as
   ``config.regen_goldens`` (bool); the ``regen_goldens`` fixture returns it and
   ``golden_dir`` is the folder the references live in.
-- The ``slow`` and ``gpu`` markers are declared in pyproject.toml.
+- The ``slow`` marker (a test over about 5 s here) is declared in pyproject.toml.
 """
 
 from __future__ import annotations
