@@ -14,14 +14,12 @@
 //
 // Files are served from 127.0.0.1 only (an ephemeral port): /viewer/ (this folder's page/),
 // /three/ (node_modules/three) and /asset/<k>/ (the folder of job k's glTF).  The browser is the
-// system Chromium ($CHROMIUM, else /usr/bin/chromium), with a fresh profile and no network use.
-import fs from 'node:fs';
+// system Chromium of browser.mjs.
 import fsp from 'node:fs/promises';
 import http from 'node:http';
-import os from 'node:os';
 import path from 'node:path';
 import { fileURLToPath } from 'node:url';
-import puppeteer from 'puppeteer-core';
+import { launchChromium, watchPage } from './browser.mjs';
 
 const here = path.dirname(fileURLToPath(import.meta.url));
 const MIME = { '.html': 'text/html', '.js': 'text/javascript', '.mjs': 'text/javascript', '.json': 'application/json',
@@ -55,23 +53,13 @@ const roots = { '/viewer/': path.join(here, 'page'), '/three/': path.join(here, 
 spec.jobs.forEach((j, k) => { roots[`/asset/${k}/`] = path.dirname(path.resolve(j.gltf)); });
 const server = await serve(roots);
 const port = server.address().port;
-const profile = await fsp.mkdtemp(path.join(os.tmpdir(), 'svbrdf-viewer-'));
-let browser;
 const results = [];
+let close = async () => {};
 try {
-  browser = await puppeteer.launch({
-    executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
-    headless: true,
-    userDataDir: profile,
-    args: ['--no-sandbox', '--disable-gpu', '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
-      '--disable-quic', '--no-first-run', '--disable-background-networking', '--disable-component-update',
-      '--disable-sync', '--disable-extensions', '--disable-default-apps', '--mute-audio',
-      `--window-size=${width},${height}`],
-  });
-  const page = await browser.newPage();
-  const logs = [];
-  page.on('console', (m) => logs.push(`${m.type()}: ${m.text()}`));
-  page.on('pageerror', (e) => logs.push(`pageerror: ${e.message}`));
+  const chromium = await launchChromium(width, height);
+  close = chromium.close;
+  const page = await chromium.browser.newPage();
+  const log = watchPage(page);
   await page.setViewport({ width, height, deviceScaleFactor: 1 });
   await page.goto(`http://127.0.0.1:${port}/viewer/render.html`, { waitUntil: 'load' });
   await page.waitForFunction('window.viewerReady === true', { timeout: 60000 });
@@ -82,10 +70,8 @@ try {
     delete r.png;
     results.push({ out: j.out, ...r });
   }
-  const warnings = logs.filter((l) => !l.startsWith('log:') && !l.startsWith('debug:'));
-  console.log(JSON.stringify({ results, console: warnings }, null, 1));
+  console.log(JSON.stringify({ results, console: log.console }, null, 1));
 } finally {
-  if (browser) await browser.close();
+  await close();
   server.close();
-  fs.rmSync(profile, { recursive: true, force: true });
 }
