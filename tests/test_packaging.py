@@ -28,3 +28,11 @@ def test_runtime_import_needs_no_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_the_report_viewer_files_are_package_data():
+    from svbrdf_tool.outputs.report_viewer import VIEWER_DIR, VIEWER_FILES
+
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    assert sorted(data["svbrdf_tool.outputs"]) == sorted(f"viewer/{f}" for f in VIEWER_FILES)
+    assert all((VIEWER_DIR / f).is_file() for f in VIEWER_FILES)

@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "export_gltf",
     "export_usd",
     "export_onnx",
+    "view",
 ]
 
 

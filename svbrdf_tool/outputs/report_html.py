@@ -8,7 +8,8 @@ Pictures made for the page go to ``report/`` beside it.
 
 Pure string building with the standard library; every value is ``html.escape``d and
 every link is a relative path inside the folder, so the page opens from the file system
-with no network (no script, no external style sheet or font).  Error maps are drawn
+with no network (no external style sheet or font; the only scripts are the 3D view's, copied
+into ``report/`` by :mod:`.report_viewer`).  Error maps are drawn
 with numpy and written through OpenImageIO (:func:`svbrdf_tool.io.images.write_png8`),
 with the gating pictures' colour ramp (:mod:`svbrdf_tool.viz`); their colour bar's labels are HTML.
 """
@@ -23,6 +24,8 @@ from pathlib import Path
 from urllib.parse import quote
 
 import numpy as np
+
+from .report_viewer import viewer_section
 
 REPORT_FILE = "report.html"
 ASSET_DIR = "report"
@@ -56,6 +59,9 @@ img.pic { max-width: 100%%; } img.thumb { width: 64px; height: 64px; image-rende
 .swatch { display: inline-block; width: 1em; height: 1em; border: 1px solid #888; vertical-align: middle; }
 .done { color: #1a7f37; } .skipped { color: #666; } .failed { color: #c62828; font-weight: bold; }
 .warn { color: #b45309; } .note { color: #555; font-size: 0.9em; }
+canvas.viewer { display: block; width: 100%%; max-width: 48em; aspect-ratio: 3 / 2; background: #1e1e1e;
+  touch-action: none; } .controls { display: flex; flex-wrap: wrap; gap: 0.4em 1.5em; margin: 0.5em 0; }
+.controls input[type=range] { vertical-align: middle; width: 8em; }
 """ % {"size": MAP_SIZE}
 
 
@@ -369,7 +375,8 @@ def write_report_html(folder, report: dict | None = None, svbrdf=None, scan_dir=
             + (f" in {_e(f'{total:.1f}')} s" if isinstance(total, (int, float)) else "")
             + f"; {len(report.get('warnings') or [])} warning(s).</p>",
             _inputs_section(report), _timings_section(report), _status_section(report), _warnings_section(report),
-            _previews_section(folder), _ground_truth_section(folder, svbrdf, scan_dir), _gating_section(folder),
+            _previews_section(folder), viewer_section(folder, ASSET_DIR, _href),
+            _ground_truth_section(folder, svbrdf, scan_dir), _gating_section(folder),
             _residual_section(folder), _files_section(folder, pending)]
     return _write_text(folder / REPORT_FILE, _page(title, [b for b in body if b]))
 

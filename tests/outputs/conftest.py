@@ -1,12 +1,15 @@
 """Fixtures of the output-writer tests: the Node tools of tools/viewer and the system Chromium.
 
-``node_tools`` installs tools/viewer's npm packages (gltf-validator, three, puppeteer-core, as
-pinned by package-lock.json) with ``npm ci --prefix tools/viewer`` when they are missing.  It skips (with the reason)
-only when node or npm is not installed; a failed install is a test failure.
+``node_tools`` installs tools/viewer's npm packages (gltf-validator, three, puppeteer-core, esbuild,
+as pinned by package-lock.json) with ``npm ci --prefix tools/viewer`` when they are missing.  It skips (with the reason)
+only when node or npm is not installed; a failed install is a test failure.  ``chromium`` skips
+without Debian's Chromium, except in CI (``CI`` set, as ``.ci/run`` runs), where the README's test
+command installs it and a missing browser is a failure, not a skip.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -17,7 +20,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))  # outputs_samples
 
 VIEWER = Path(__file__).resolve().parents[2] / "tools" / "viewer"
-NODE_PACKAGES = ("gltf-validator", "three", "puppeteer-core")
+NODE_PACKAGES = ("gltf-validator", "three", "puppeteer-core", "esbuild")
 
 
 def _installed() -> bool:
@@ -44,9 +47,12 @@ def node_tools() -> Path:
 
 @pytest.fixture(scope="session")
 def chromium() -> str:
-    """Path of the system Chromium (Debian package `chromium`); skips if absent."""
+    """Path of the system Chromium (Debian package `chromium`); skips if absent (fails in CI)."""
     for name in ("chromium", "chromium-browser"):
         path = shutil.which(name)
         if path:
             return path
-    pytest.skip("needs the system Chromium for the three.js viewer (apt-get install -y chromium)")
+    reason = "needs the system Chromium for the three.js viewer (apt-get install -y chromium)"
+    if os.environ.get("CI"):
+        pytest.fail(f"{reason}: the README's test command installs it in CI")
+    pytest.skip(reason)

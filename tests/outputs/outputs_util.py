@@ -54,6 +54,24 @@ def usd_validation_errors(path) -> tuple[list[str], list[str]]:
     return errors, excluded
 
 
+def run_node_tool(script: Path, spec_path: Path, spec: dict, timeout_s: float, chromium: str | None) -> dict:
+    """Write ``spec`` to ``spec_path``, run ``node script spec_path`` (the browser: ``chromium``) and
+    return the JSON it prints."""
+    spec_path.write_text(json.dumps(spec))
+    env = {**os.environ, **({"CHROMIUM": chromium} if chromium else {})}
+    p = subprocess.run(["node", str(script), str(spec_path)], capture_output=True, text=True, timeout=timeout_s, env=env)
+    assert p.returncode == 0, f"{script.name} failed ({p.returncode}): {p.stderr[-3000:]}"
+    return json.loads(p.stdout)
+
+
+def check_page(viewer: Path, url: str, steps: list[dict], out_dir: Path, chromium: str | None = None,
+               width: int = 1100, height: int = 900, timeout_s: float = 400) -> dict:
+    """Open ``url`` in headless Chromium and run ``steps`` on it (tools/viewer/page_check.mjs, which
+    says what a step is); returns its report: ``steps`` (each step's result), ``console``, ``requests``, ``failed``."""
+    spec = {"url": url, "width": width, "height": height, "steps": steps}
+    return run_node_tool(viewer / "page_check.mjs", out_dir / "page.json", spec, timeout_s, chromium)
+
+
 def render_gltf(viewer: Path, jobs: list[dict], out_dir: Path, width: int = 256, height: int = 256,
                 timeout_s: float = 300, chromium: str | None = None) -> tuple[list[dict], list[np.ndarray]]:
     """Render glTF files with three.js in headless Chromium (tools/viewer/render.mjs).
@@ -66,13 +84,8 @@ def render_gltf(viewer: Path, jobs: list[dict], out_dir: Path, width: int = 256,
     from svbrdf_tool.outputs.textures import srgb_decode
 
     jobs = [{**j, "gltf": str(j["gltf"]), "out": str(j.get("out", out_dir / f"job{k}.png"))} for k, j in enumerate(jobs)]
-    spec = out_dir / "jobs.json"
-    spec.write_text(json.dumps({"width": width, "height": height, "jobs": jobs}))
-    env = {**os.environ, **({"CHROMIUM": chromium} if chromium else {})}
-    p = subprocess.run(["node", str(viewer / "render.mjs"), str(spec)], capture_output=True, text=True,
-                       timeout=timeout_s, env=env)
-    assert p.returncode == 0, f"render.mjs failed ({p.returncode}): {p.stderr[-3000:]}"
-    report = json.loads(p.stdout)
+    report = run_node_tool(viewer / "render.mjs", out_dir / "jobs.json", {"width": width, "height": height, "jobs": jobs},
+                           timeout_s, chromium)
     images = [srgb_decode(read_image(j["out"], channels=3)) for j in jobs]
     return report["results"], images
 

@@ -24,7 +24,8 @@ VOID = {"img", "meta", "br", "link", "hr", "input"}
 
 
 class _Page(HTMLParser):
-    """Collects every src/href and checks that elements nest (html.parser itself accepts anything)."""
+    """Collects every src/href and checks that elements nest (html.parser itself accepts anything);
+    a <script> must name its file (src) and hold no code."""
 
     def __init__(self):
         super().__init__(convert_charrefs=True)
@@ -32,9 +33,12 @@ class _Page(HTMLParser):
         self.stack: list[str] = []
         self.tags: set[str] = set()
         self.text: list[str] = []
+        self.inline_script = ""
 
     def handle_starttag(self, tag, attrs):
         self.tags.add(tag)
+        if tag == "script":
+            assert dict(attrs).get("src"), "a script with no src"
         self.links += [v for k, v in attrs if k in ("src", "href") and v is not None]
         if tag not in VOID:
             self.stack.append(tag)
@@ -44,7 +48,10 @@ class _Page(HTMLParser):
         self.stack.pop()
 
     def handle_data(self, data):
-        self.text.append(data)
+        if self.stack and self.stack[-1] == "script":
+            self.inline_script += data.strip()
+        else:
+            self.text.append(data)
 
 
 def parse_page(path: Path) -> _Page:
@@ -55,7 +62,8 @@ def parse_page(path: Path) -> _Page:
     page.feed(text)
     page.close()
     assert page.stack == [], page.stack
-    assert not page.tags & {"script", "link", "iframe"}, page.tags  # nothing fetched but the pictures
+    assert not page.tags & {"link", "iframe", "object", "embed"}, page.tags  # nothing fetched but pictures and scripts
+    assert page.inline_script == "", page.inline_script  # every script is a file of the folder (its src below)
     root = path.parent.resolve()
     for link in page.links:
         assert ":" not in link.split("/")[0] and not link.startswith(("/", "#")), link
@@ -80,7 +88,7 @@ def test_report_html_opens_offline_and_shows_the_run(recon, mini_scan_dir):
     report = json.loads((recon / "report.json").read_text())
     for heading in ("Inputs", "Timings per stage", "Fit status", "Warnings", "Maps", "Ground truth", "Gating", "Files"):
         assert heading in text, heading
-    assert "Measurement residual" not in text  # no maps/residual.exr here
+    assert "Measurement residual" in text and "viz/residual.png" in page.links  # the fit's residual map
     assert report["inputs"]["patterns_sha256"] in text and report["inputs"]["device"] in text
     assert all(stage in text for stage in ("ingest", "inference", "fitting", "write_maps"))
     links = set(page.links)
@@ -114,11 +122,12 @@ def test_every_value_is_escaped(recon, tmp_path):
     assert "Ground truth" not in " ".join(page.text)  # that scan has no gt/
 
 
-def test_residual_section_when_the_folder_has_one(recon, tmp_path):
+def test_residual_section_drawn_from_the_maps_without_viz(recon, tmp_path):
     from svbrdf_tool.io.images import write_exr
 
     out = tmp_path / "o"
     shutil.copytree(recon, out)
+    (out / "viz" / "residual.png").unlink()  # maps/residual.exr only: the page draws it
     write_exr(out / "maps" / "residual.exr", np.random.default_rng(0).uniform(0, 0.1, (FAULT_RES, FAULT_RES, 3)))
     write_report_html(out)  # report.json and the maps read from the folder
     page = parse_page(out / REPORT_FILE)

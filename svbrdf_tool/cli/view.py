@@ -1,0 +1,36 @@
+"""``svbrdf-tool view``: serve a reconstruction folder on localhost and open its report page."""
+
+from __future__ import annotations
+
+import click
+
+
+@click.command("view")
+@click.argument("out_dir", type=click.Path())
+@click.option("--port", type=click.IntRange(0, 65535), default=0, show_default=True,
+              help="Port on 127.0.0.1; 0 picks a free one.")
+@click.option("--no-browser", is_flag=True, help="Only print the URL; open no browser.")
+def command(out_dir, port, no_browser):
+    """Serve OUT_DIR on http://127.0.0.1 and open its report.html in a browser; Ctrl-C stops.
+
+    OUT_DIR is a reconstruction folder (or a batch's output root: its batch-summary.html).
+    The page also opens straight from the file system; serving it is for browsers or
+    settings that refuse file:// pages (docs/report.md).
+    """
+    import threading
+    import webbrowser
+
+    from ..outputs.report_viewer import make_server, page_of
+
+    page = page_of(out_dir)
+    server = make_server(out_dir, port)
+    url = f"http://127.0.0.1:{server.server_address[1]}/{page}"
+    click.echo(f"serving {out_dir} at {url} (Ctrl-C stops)", nl=True)
+    if not no_browser:  # in a thread: a text-mode browser would hold the terminal until it quits
+        threading.Thread(target=webbrowser.open, args=(url,), daemon=True).start()
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        click.echo("stopped")
+    finally:
+        server.server_close()
