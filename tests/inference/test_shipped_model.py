@@ -87,11 +87,18 @@ def test_parity_with_contract_reference(shipped):
         assert np.unique(e_all).size >= 2, "simulated scans reach a single expert"
 
 
+def _training_run(net, name: str) -> Path:
+    """The run directory the model card's training command wrote (``--out``), else runs/NAME."""
+    words = str((net.card.get("training") or {}).get("command") or "").split()
+    out = words[words.index("--out") + 1] if "--out" in words[:-1] else f"runs/{name}"
+    return RUNS / Path(out).name
+
+
 def test_parity_with_trained_torch_model(shipped):
     name, net, _, m, pos = shipped
-    run = RUNS / name
+    run = _training_run(net, name)
     if not (run / "model.pt").is_file():
-        pytest.skip(f"runs/{name} (the training run) is not here")
+        pytest.skip(f"{run} (the training run) is not here")
     torch = pytest.importorskip("torch")
     from svbrdf_tool.training.checkpoint import load_trained_model
 
