@@ -24,11 +24,16 @@ def command(out_dir, port, no_browser):
 
     page = page_of(out_dir)
     server = make_server(out_dir, port)
-    url = f"http://127.0.0.1:{server.server_address[1]}/{page}"
-    click.echo(f"serving {out_dir} at {url} (Ctrl-C stops)", nl=True)
-    if not no_browser:  # in a thread: a text-mode browser would hold the terminal until it quits
-        threading.Thread(target=webbrowser.open, args=(url,), daemon=True).start()
-    try:
+    try:  # from here on Ctrl-C stops the server, whenever it comes
+        url = f"http://127.0.0.1:{server.server_address[1]}/{page}"
+        click.echo(f"serving {out_dir} at {url} (Ctrl-C stops)")
+        if not no_browser:
+            try:
+                browser = webbrowser.get()
+            except webbrowser.Error:
+                click.echo("no browser found here: open the URL in one")
+            else:  # in a thread: a text-mode browser would hold the terminal until it quits
+                threading.Thread(target=browser.open, args=(url,), daemon=True).start()
         server.serve_forever()
     except KeyboardInterrupt:
         click.echo("stopped")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+import os
 import re
 import shutil
 import signal
@@ -21,6 +22,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
@@ -231,19 +233,26 @@ def test_batch_summary_page_in_the_browser(node_tools, chromium, recon, tiny_mod
 
 
 # ---------------------------------------------------------------- svbrdf-tool view
-def _start_view(folder: Path) -> tuple[subprocess.Popen, str]:
-    p = subprocess.Popen([sys.executable, "-m", "svbrdf_tool.cli", "view", str(folder), "--no-browser"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def _start_view(folder: Path, *args: str, env: dict | None = None) -> tuple[subprocess.Popen, str]:
+    """``svbrdf-tool view FOLDER ARGS`` in a process (``--no-browser`` unless ARGS say otherwise); its URL."""
+    p = subprocess.Popen([sys.executable, "-m", "svbrdf_tool.cli", "view", str(folder), *(args or ["--no-browser"])],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    line = _read_line(p)
+    m = re.fullmatch(rf"serving {re.escape(str(folder))} at (http://127\.0\.0\.1:(\d+)/\S+) \(Ctrl-C stops\)\n", line)
+    assert m, line
+    return p, m.group(1)
+
+
+def _read_line(p: subprocess.Popen, timeout_s: float = 60) -> str:
+    """The next line ``p`` prints, within ``timeout_s`` (else ``p`` is killed and the test fails)."""
     line: list[str] = []
     reader = threading.Thread(target=lambda: line.append(p.stdout.readline()), daemon=True)
     reader.start()
-    reader.join(60)
+    reader.join(timeout_s)
     if not line or not line[0]:
         p.kill()
-        pytest.fail(f"svbrdf-tool view printed no URL: {p.stderr.read() if p.poll() is not None else '(still running)'}")
-    m = re.fullmatch(rf"serving {re.escape(str(folder))} at (http://127\.0\.0\.1:(\d+)/\S+) \(Ctrl-C stops\)\n", line[0])
-    assert m, line[0]
-    return p, m.group(1)
+        pytest.fail(f"svbrdf-tool view printed no line: {p.stderr.read() if p.poll() is not None else '(still running)'}")
+    return line[0]
 
 
 def test_view_serves_the_folder_on_localhost_and_stops_on_ctrl_c(node_tools, chromium, recon, tmp_path):
@@ -252,8 +261,7 @@ def test_view_serves_the_folder_on_localhost_and_stops_on_ctrl_c(node_tools, chr
         assert url.endswith("/" + REPORT_FILE)
         run = check_page(node_tools, url, [{"do": "wait", "js": READY}, {"do": "images"}], tmp_path, chromium=chromium)
     finally:
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=30)
+        out, err = _stop(p)
     assert p.returncode == 0 and out.strip() == "stopped" and err == "", (p.returncode, out, err)
     origin = url.rsplit("/", 1)[0] + "/"
     assert page_problems(run) == [] and requests_outside(run, origin) == []
@@ -269,11 +277,48 @@ def test_view_serves_the_folder_on_localhost_and_stops_on_ctrl_c(node_tools, chr
         pass  # the server is gone
 
 
-def test_view_of_a_batch_root_opens_its_summary(recon, tmp_path):
+def _stop(p: subprocess.Popen) -> tuple[str, str]:
+    p.send_signal(signal.SIGINT)
+    return p.communicate(timeout=30)
+
+
+def _page_folder(tmp_path) -> Path:
+    folder = tmp_path / "recon"
+    folder.mkdir()
+    (folder / REPORT_FILE).write_text("<!DOCTYPE html>")
+    return folder
+
+
+def test_view_opens_the_browser_where_there_is_one(tmp_path):
+    opened = tmp_path / "opened"
+    browser = f"{sys.executable} -c \"import sys; open({str(opened)!r}, 'w').write(sys.argv[1])\" %s"
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    p, url = _start_view(_page_folder(tmp_path), "--port", "0", env={**env, "BROWSER": browser})
+    try:
+        for _ in range(300):  # the browser runs in a thread of its own
+            if opened.is_file() and opened.read_text():
+                break
+            time.sleep(0.1)
+    finally:
+        out, _ = _stop(p)
+    assert opened.read_text() == url and out.strip() == "stopped"
+
+
+def test_view_says_when_there_is_no_browser(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "BROWSER")}
+    p, _ = _start_view(_page_folder(tmp_path), "--port", "0", env={**env, "PATH": str(tmp_path)})  # none on PATH
+    try:
+        line = _read_line(p)
+    finally:
+        out, err = _stop(p)
+    assert line == "no browser found here: open the URL in one\n" and out == "stopped\n" and err == "", (line, out, err)
+
+
+def test_view_of_a_batch_root_opens_its_summary(tmp_path):
     from svbrdf_tool.outputs.report_viewer import page_of
 
     (tmp_path / BATCH_SUMMARY_FILE).write_text("<!DOCTYPE html>")
-    assert page_of(tmp_path) == BATCH_SUMMARY_FILE and page_of(recon) == REPORT_FILE
+    assert page_of(tmp_path) == BATCH_SUMMARY_FILE and page_of(_page_folder(tmp_path)) == REPORT_FILE
 
 
 @pytest.mark.parametrize("case", ["missing", "file", "empty", "old"])
@@ -292,12 +337,12 @@ def test_view_refuses_what_is_no_reconstruction_in_one_line(capfd, tmp_path, cas
     assert_one_line(code, err, f"{target}: {expected}")
 
 
-def test_view_says_so_when_the_port_is_taken(capfd, recon):
+def test_view_says_so_when_the_port_is_taken(capfd, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         s.listen(1)
         port = s.getsockname()[1]
-        code, out, err = run_cli(capfd, "view", recon, "--no-browser", "--port", port)
+        code, out, err = run_cli(capfd, "view", _page_folder(tmp_path), "--no-browser", "--port", port)
     assert code == 2
     assert_one_line(code, err, f"cannot serve on 127.0.0.1:{port}: ")
 
