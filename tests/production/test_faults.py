@@ -230,6 +230,8 @@ def _scan_with_device_file(scan) -> Path:
     from svbrdf_tool.device import load_device
 
     ref = json.loads((scan / "scan.json").read_text())["device"]
+    if not ref.startswith("builtin:") and (scan / ref).resolve() == (scan / "device.json").resolve():
+        return scan / "device.json"  # already a device file of its own (Device.save never writes over its source)
     dev = load_device(ref) if ref.startswith("builtin:") else load_device(scan / ref)
     path = dev.save(scan / "device.json")
     edit_manifest(scan, lambda d: d.update(device="device.json"))
