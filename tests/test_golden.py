@@ -58,6 +58,7 @@ def reconstruction(tmp_path_factory):
     return SVBRDF.load(out), out
 
 
+@pytest.mark.slow
 def test_golden_maps(reconstruction, regen_goldens, tmp_path):
     ours, out = reconstruction
     if regen_goldens:

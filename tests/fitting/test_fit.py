@@ -380,6 +380,7 @@ def test_pool_workers_all_start_single_threaded(monkeypatch):
     assert os.environ["OPENBLAS_NUM_THREADS"] == "4"  # the parent's own settings are restored
 
 
+@pytest.mark.slow
 def test_a_failed_call_does_not_hang_another_thread_sharing_the_pool():
     """Thread A's bad input ends the shared pool; thread B, fitting on it meanwhile, ends too (result or one error)."""
     import threading

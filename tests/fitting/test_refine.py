@@ -106,6 +106,7 @@ def test_exact_start_stays_exact_and_residual_is_the_noise_floor(rig32, patterns
     assert np.median(angle_deg(r["normal"], n)) < 0.5
 
 
+@pytest.mark.slow
 def test_fit_lumitexels_with_refinement_is_the_same_with_two_workers(rig32, rig64, patterns):
     p = random_texels(600, 21, max_tilt_deg=30)
     dg, sp = render(rig64, p, noise=0.3, seed=2)  # lumitexels this noisy give a start worth refining

@@ -130,6 +130,7 @@ def test_output_root_equal_to_the_scans_folder_leaves_the_scans_intact(capfd, sc
     assert tree_digest(scans[0].parent) == before  # no batch-summary.json either
 
 
+@pytest.mark.slow
 def test_jobs_2(capfd, scans, prod_model, tmp_path):
     """Two scans in two processes: both done, maps byte-identical to one scan reconstructed alone."""
     out_root = tmp_path / "out"
@@ -189,6 +190,7 @@ def test_is_complete_on_a_real_output(reference_out):
     assert is_complete(reference_out)
 
 
+@pytest.mark.slow
 def test_ctrl_c_with_jobs_2_then_resume(capfd, scans, prod_model, tmp_path):
     """Ctrl-C while two worker processes reconstruct: exit 130, one line, no temp folder, no scan started after it;
     the next run finishes the batch."""

@@ -45,6 +45,7 @@ def ray_local():
     ray.shutdown()
 
 
+@pytest.mark.slow
 def test_ray_maps_identical_to_local(ray_local, capfd, prod_scan, prod_model, reference_out, tmp_path):
     """CLI ``--executor ray`` with chunks of 256 texels (3 tasks over 2 actors) against the local reference (one chunk)."""
     out = tmp_path / "ray"
@@ -57,6 +58,7 @@ def test_ray_maps_identical_to_local(ray_local, capfd, prod_scan, prod_model, re
     assert sorted(ours["outputs"]) == sorted(ref["outputs"])
 
 
+@pytest.mark.slow
 def test_batch_through_ray(ray_local, capfd, prod_scan, prod_model, reference_out, tmp_path):
     scans = tmp_path / "scans"
     for name in ("one", "two"):
@@ -76,6 +78,7 @@ def _chunk(n=300):
     return rgb.mean(-1), pos, rgb
 
 
+@pytest.mark.slow
 def test_an_error_on_an_actor_comes_back_as_itself(ray_local, prod_model):
     """A chunk with NaN measurements: the actor's InputError is re-raised here, one line, not Ray's remote traceback."""
     from svbrdf_tool.device import load_device
@@ -90,6 +93,7 @@ def test_an_error_on_an_actor_comes_back_as_itself(ray_local, prod_model):
     assert "NaN or Inf" in str(e.value) and "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_an_actor_that_cannot_load_the_model_is_one_line(ray_local, tmp_path):
     """The model folder does not exist on the node (no shared storage): an SvbrdfError in one line."""
     from svbrdf_tool.device import load_device

@@ -78,6 +78,7 @@ def _tiny(**loss):
     return config_from_dict(d)
 
 
+@pytest.mark.slow
 def test_sparse_and_distilled_tiny_runs_train(tmp_path):
     cfg = _tiny(sparse_leds=64, lobe_leds=4, latent_weight=0.5, distill_steps=10, balance=0.1)
     seen = {}
@@ -90,6 +91,7 @@ def test_sparse_and_distilled_tiny_runs_train(tmp_path):
         assert math.isfinite(v)
 
 
+@pytest.mark.slow
 def test_ae_phase_then_ae_from(tmp_path):
     ae_dir, main_dir = tmp_path / "ae", tmp_path / "main"
     cli.main(["train", "--config", "tiny", "--out", str(ae_dir), "--phase", "ae", "--quiet"], standalone_mode=False)
@@ -128,6 +130,7 @@ def _state(run, phase):
     return torch.load(run / "checkpoints" / f"{phase}.pt", weights_only=False)["model"]
 
 
+@pytest.mark.slow
 def test_warm_start_keeps_the_latent_space_and_the_network(tmp_path):
     """--init-from --freeze-encoder trains only the latent transform; --init-from on the main phase
     starts from the earlier network (not from scratch) under the new transform."""

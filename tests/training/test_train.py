@@ -33,6 +33,7 @@ def tiny_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_tiny_run_writes_everything(tiny_run):
     for name in ("config.json", "losses.csv", "validation.csv", "loss_curve.png", "model.pt", "model.json",
                  "patterns.npy", "card.json", "gating_stats.npz", "gating_stats.json", "checkpoints/ae.pt",
@@ -50,6 +51,7 @@ def test_tiny_run_writes_everything(tiny_run):
     assert npz["mean_specular"].shape == (4, 768) and npz["hist_counts"].sum() == 256
 
 
+@pytest.mark.slow
 def test_tiny_loss_falls(tiny_run):
     rows = _rows(tiny_run / "losses.csv")
     for phase in ("ae", "main"):
@@ -59,6 +61,7 @@ def test_tiny_loss_falls(tiny_run):
     assert float(val[-1]["val_loss"]) < float(val[0]["val_loss"])
 
 
+@pytest.mark.slow
 def test_trained_model_export_parity(tiny_run):
     model, meta = load_trained_model(tiny_run)
     assert meta["patterns_sha256"] == patterns_sha256(np.load(tiny_run / "patterns.npy"))
@@ -83,6 +86,7 @@ class _Stop(Exception):
     pass
 
 
+@pytest.mark.slow
 def test_resume_reproduces_uninterrupted(tmp_path):
     cfg = _small()
     train(cfg, tmp_path / "a", progress=False, command="test")
@@ -106,6 +110,7 @@ def test_resume_reproduces_uninterrupted(tmp_path):
         assert la == lb
 
 
+@pytest.mark.slow
 def test_seed_determinism(tmp_path):
     train(_small(), tmp_path / "s0", progress=False)
     train(_small(), tmp_path / "s0b", progress=False)
