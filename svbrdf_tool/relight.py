@@ -197,7 +197,7 @@ def default_device_for(svbrdf: SVBRDF, maps_dir=None):
         return ref
     if isinstance(ref, str) and maps_dir is not None:
         path = Path(maps_dir) / ref
-        if path.is_file():
+        if os.path.isfile(path):  # False, not OSError, for a name too long for the file system
             return path
     return "builtin:lightstage-12288"
 

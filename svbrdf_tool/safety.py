@@ -49,6 +49,12 @@ MAX_CHECKED = 100_000
 #: Largest marker or device JSON file read to recognise it (larger ones are not recognised).
 MARKER_MAX_BYTES = 4 << 20
 
+#: Longest name of one file or folder, and longest path, in bytes (Linux: NAME_MAX, and PATH_MAX less its NUL).
+#: A path an input file gives beyond these is refused by :func:`path_too_long`'s callers before the file system
+#: answers ENAMETOOLONG (an OSError that ``Path.exists`` does not catch).
+MAX_NAME_BYTES = 255
+MAX_PATH_BYTES = 4095
+
 #: Marker file of each kind of output -> (its ``format``, the protected files that kind holds itself).
 OWN_OUTPUTS = {
     "report.json": ("svbrdf-tool/report", ()),       # reconstruct, batch
@@ -216,3 +222,23 @@ def scan_folder(scan_dir) -> str:
     """The folder of a scan given as its folder or as its ``scan.json``."""
     p = Path(os.fspath(scan_dir))
     return os.fspath(p.parent if p.suffix == ".json" and not p.is_dir() else p)
+
+
+def path_too_long(path: str) -> str | None:
+    """Why the file system would refuse ``path`` as too long (one of its names over :data:`MAX_NAME_BYTES`, the
+    whole over :data:`MAX_PATH_BYTES`, counted in the bytes the file system gets), or None."""
+    try:
+        raw = os.fsencode(path)
+    except UnicodeEncodeError:  # a lone surrogate that is no escaped byte
+        raw = path.encode("utf-8", "surrogatepass")
+    if len(raw) > MAX_PATH_BYTES:
+        return f"{len(raw)} bytes; at most {MAX_PATH_BYTES} are allowed"
+    longest = max(len(name) for name in raw.split(os.fsencode(os.sep)))
+    if longest > MAX_NAME_BYTES:
+        return f"a name of {longest} bytes; at most {MAX_NAME_BYTES} are allowed in one name"
+    return None
+
+
+def shown_path(rel: str, keep: int = 60) -> str:
+    """``rel`` for a message: cut to its first ``keep`` characters, and its length said, when it is longer."""
+    return rel if len(rel) <= keep + 20 else f"{rel[:keep]}... ({len(rel)} characters)"

@@ -33,6 +33,7 @@ from ..device import Device, load_device
 from ..errors import InputError, MismatchError
 from ..io.images import image_spec
 from ..patterns import load_patterns, patterns_sha256
+from ..safety import path_too_long, shown_path
 from ..schema import read_json, validate
 
 FORMAT = "svbrdf-tool/scan"
@@ -193,14 +194,21 @@ class Scan:
         return sum(len(c.frames) for c in self.captures)
 
 
+MIN_EXPOSURE_S = 1e-9
+"""Shortest exposure a frame may have (1 ns; the schema asks only for > 0).  The HDR merge scales by 1/t in
+float32: 1e-300 s overflowed to inf, NaN radiance and two numpy RuntimeWarnings on stderr (found by
+tests/production/test_fuzz.py)."""
+
+
 # ---------------------------------------------------------------- path safety
 def resolve_inside(root: Path, rel: str, where: str, manifest: Path) -> Path:
     """Resolve the manifest path ``rel`` against the scan folder ``root``, refusing escapes.
 
     Refused (InputError naming ``manifest`` and the field ``where``): absolute
     paths (POSIX ``/x``, Windows ``C:\\x`` or ``\\\\server\\x``), any ``..``
-    component, NUL characters, and paths whose real path (symlinks resolved,
-    ``os.path.realpath``) lies outside the real path of ``root``.
+    component, NUL characters, paths too long for the file system
+    (:func:`svbrdf_tool.safety.path_too_long`), and paths whose real path (symlinks
+    resolved, ``os.path.realpath``) lies outside the real path of ``root``.
     """
     if "\x00" in rel:
         raise InputError(f"{where}: path contains a NUL character", manifest)
@@ -211,7 +219,11 @@ def resolve_inside(root: Path, rel: str, where: str, manifest: Path) -> Path:
     if ".." in parts:
         raise InputError(f"{where}: path '{rel}' leaves the scan folder ('..' is not allowed)", manifest)
     root_real = os.path.realpath(root)
-    target = os.path.realpath(os.path.join(root_real, *[p for p in parts if p not in ("", ".")]))
+    joined = os.path.join(root_real, *[p for p in parts if p not in ("", ".")])
+    too_long = path_too_long(joined)
+    if too_long:
+        raise InputError(f"{where}: path '{shown_path(rel)}' is too long for the file system ({too_long})", manifest)
+    target = os.path.realpath(joined)
     if os.path.commonpath([root_real, target]) != root_real:
         raise InputError(f"{where}: path '{rel}' resolves to {target}, outside the scan folder (symlink)", manifest)
     return Path(target)
@@ -219,7 +231,11 @@ def resolve_inside(root: Path, rel: str, where: str, manifest: Path) -> Path:
 
 # ------------------------------------------------------------------- headers
 def read_frame_header(path: Path, exposure_s: float, file: str, where: str, manifest: Path) -> Frame:
-    """Check a frame's header (no pixels read): existence, readability, size limit, channels, format."""
+    """Check a frame's header (no pixels read): existence, readability, size limit, channels, format; and that its
+    exposure is at least :data:`MIN_EXPOSURE_S`."""
+    if not exposure_s >= MIN_EXPOSURE_S:  # the schema refuses <= 0, NaN and > 3600 s by themselves
+        raise InputError(f"{where}.exposure_s: {exposure_s:g} s is shorter than {MIN_EXPOSURE_S:g} s (1 ns), "
+                         f"shorter than any shutter", manifest)
     if not path.exists():
         raise InputError(f"frame file not found ({where} in {manifest.name})", path)
     if not path.is_file():

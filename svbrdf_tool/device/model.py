@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, OutputError
+from ..safety import path_too_long, shown_path
 from ..schema import read_json, validate
 from .camera import Camera
 
@@ -253,10 +254,13 @@ def _hash_parts(tag: bytes, parts: dict) -> str:
 
 
 def _inside(base_dir: Path, rel: str, field_name: str, path) -> Path:
-    """``base_dir / rel``, refused when it leaves ``base_dir`` (absolute, ``..``, a symlink out)."""
+    """``base_dir / rel``, refused when it leaves ``base_dir`` (absolute, ``..``, a symlink out) or is too long."""
     if "\x00" in rel or os.path.isabs(rel) or rel.startswith(("/", "\\")) or ".." in rel.replace("\\", "/").split("/"):
         raise InputError(f"{field_name}: path '{rel}' must stay inside the device file's folder", path)
     root = os.path.realpath(base_dir)
+    too_long = path_too_long(os.path.join(root, rel))
+    if too_long:
+        raise InputError(f"{field_name}: path '{shown_path(rel)}' is too long for the file system ({too_long})", path)
     target = os.path.realpath(os.path.join(root, rel))
     if os.path.commonpath([root, target]) != root:
         raise InputError(f"{field_name}: path '{rel}' resolves to {target}, outside the device file's folder", path)

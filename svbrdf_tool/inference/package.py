@@ -25,6 +25,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import InputError, MismatchError
+from ..safety import path_too_long, shown_path
 from ..schema import read_json
 from .session import DEFAULT_THREADS, open_session
 
@@ -374,6 +375,11 @@ def load_model(model_dir, threads: int = DEFAULT_THREADS, providers=None, spinni
     if card["patterns"]["count"] != card["n_patterns"]:
         raise InputError(f"patterns.count {card['patterns']['count']} differs from n_patterns {card['n_patterns']}",
                          card_path)
+    for key in ("patterns", "onnx"):  # a name Path.is_file would answer with OSError ENAMETOOLONG
+        too_long = path_too_long(os.fspath(model_dir / card[key]["file"]))
+        if too_long:
+            raise InputError(f"{key}.file: name '{shown_path(card[key]['file'])}' is too long for the file system "
+                             f"({too_long})", card_path)
     pat_path = model_dir / card["patterns"]["file"]
     if not pat_path.is_file():
         raise InputError("patterns file named by card.json not found", pat_path)
