@@ -292,9 +292,14 @@ def _holdout_capture(scan, index: int):
 
     hold = scan.meta.get("holdout") if isinstance(scan.meta, dict) else None
     caps = hold.get("captures") if isinstance(hold, dict) else None
-    if not caps:
+    malformed = InputError("meta.holdout is malformed (needs patterns.file, patterns.sha256 and a list of captures, "
+                           "each with a pattern and a list of frames, each with a file and an exposure_s)",
+                           scan.manifest_path)
+    if caps is None or caps == []:
         raise InputError("the scan has no held-out captures (simulate --holdout N writes them in meta.holdout)",
                          scan.manifest_path)
+    if not isinstance(caps, list):
+        raise malformed
     if not (0 <= index < len(caps)):
         raise InputError(f"held-out capture {index} is outside 0..{len(caps) - 1}", scan.manifest_path)
     try:
@@ -303,9 +308,10 @@ def _holdout_capture(scan, index: int):
         cap = caps[index]
         row = int(cap["pattern"])
         frames_doc = cap["frames"]
-    except (KeyError, TypeError, ValueError):
-        raise InputError("meta.holdout is malformed (needs patterns.file, patterns.sha256 and captures with "
-                         "pattern and frames)", scan.manifest_path) from None
+        if not (isinstance(pat_file, str) and isinstance(sha, str) and isinstance(frames_doc, list)):
+            raise TypeError
+    except (KeyError, TypeError, ValueError, OverflowError):
+        raise malformed from None
     P = load_patterns(resolve_inside(scan.root, pat_file, "meta.holdout.patterns.file", scan.manifest_path),
                       n_leds=scan.device.n_leds)
     if patterns_sha256(P) != sha:
@@ -317,11 +323,16 @@ def _holdout_capture(scan, index: int):
     frames = []
     for j, fd in enumerate(frames_doc):
         where = f"meta.holdout.captures[{index}].frames[{j}]"
-        e = float(fd["exposure_s"])
+        try:
+            e, rel = float(fd["exposure_s"]), fd["file"]
+            if not isinstance(rel, str) or isinstance(fd["exposure_s"], bool):
+                raise TypeError
+        except (KeyError, TypeError, ValueError, OverflowError):
+            raise malformed from None
         if not (e > 0):
             raise InputError(f"{where}.exposure_s must be > 0", scan.manifest_path)
-        path = resolve_inside(scan.root, fd["file"], where, scan.manifest_path)
-        fr = read_frame_header(path, e, fd["file"], where, scan.manifest_path)
+        path = resolve_inside(scan.root, rel, where, scan.manifest_path)
+        fr = read_frame_header(path, e, rel, where, scan.manifest_path)
         if (fr.width, fr.height) != (scan.device.camera.width, scan.device.camera.height):
             raise InputError(f"frame is {fr.width}x{fr.height} but the device camera is "
                              f"{scan.device.camera.width}x{scan.device.camera.height}", path)
