@@ -17,7 +17,9 @@ import click
                    "(docs/production.md).")
 @click.option("--device", "torch_device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
               help="Where torch trains.")
-@click.option("--resume", is_flag=True, help="Continue the run in --out from its latest checkpoint.")
+@click.option("--resume", is_flag=True,
+              help="Continue the training run in --out from its latest checkpoint (a new or empty --out starts "
+                   "it; a folder with files that is no training run is refused).")
 @click.option("--max-minutes", type=click.FloatRange(min=0.01), default=None,
               help="Wall-clock budget of the whole run (overrides the config's max_minutes).")
 @click.option("--seed", type=int, default=None, help="Override the config's seed.")

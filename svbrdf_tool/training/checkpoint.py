@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from ..errors import InputError
+from ..schema import read_json
 from .models import Arch, CaptureNet
 
 MODEL_FORMAT = "svbrdf-tool/trained-model"
@@ -54,10 +55,9 @@ def load_checkpoint(path: Path, map_location="cpu") -> tuple[dict, dict]:
     except Exception as e:  # a torn, foreign or unsafe file
         raise InputError(f"cannot load checkpoint safely ({type(e).__name__}: {e})", path) from None
     side = path.with_suffix(".json")
-    try:
-        meta = json.loads(side.read_text()) if side.is_file() else {}
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"cannot read checkpoint metadata ({e})", side) from None
+    meta = read_json(side) if side.is_file() else {}
+    if not isinstance(meta, dict):
+        raise InputError("checkpoint metadata is not a JSON object", side)
     return payload, meta
 
 

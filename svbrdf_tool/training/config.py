@@ -8,12 +8,13 @@ holds.
 
 from __future__ import annotations
 
-import json
 import math
+import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from ..errors import InputError
+from ..schema import read_json
 from .data import DataConfig
 
 CONFIG_DIR = Path(__file__).parent / "configs"
@@ -21,6 +22,7 @@ PATTERN_SOURCES = ("learned", "pca")
 PATTERN_INITS = ("random", "pca")
 LOSS_MODES = ("exact", "topk")
 SCHEDULES = ("constant", "cosine")
+MAX_WIDTH = 65536  # widest layer a config may ask for (the paper's widest is 12,480)
 
 
 @dataclass(frozen=True)
@@ -125,10 +127,33 @@ def _build(cls, d: dict, where: str, path):
     unknown = sorted(set(d) - known)
     if unknown:
         raise InputError(f"unknown key(s) in '{where}': {', '.join(unknown)} (valid: {', '.join(sorted(known))})", path)
+    hints = typing.get_type_hints(cls)
+    for key, value in d.items():
+        want = _SCALAR_TYPES.get(hints[key])
+        if want is not None and not _is_a(value, hints[key]):
+            raise InputError(f"'{where}.{key}' must be {want}, got {type(value).__name__} {_short(value)}", path)
     try:
         return cls(**d)
     except TypeError as e:
         raise InputError(f"'{where}': {e}", path) from None
+
+
+_SCALAR_TYPES = {int: "an integer", float: "a finite number", str: "a string", bool: "true or false",
+                 dict: "an object"}
+
+
+def _is_a(value, kind) -> bool:
+    """JSON ``value`` fits a config field of type ``kind`` (bools are not numbers; ints are floats)."""
+    if kind is bool or isinstance(value, bool):
+        return kind is bool and isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, (int, float)) and math.isfinite(value)
+    return isinstance(value, kind)
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def config_from_dict(d: dict, path="<config>") -> TrainConfig:
@@ -179,6 +204,19 @@ def _check(cfg: TrainConfig, path) -> None:
         raise InputError("max_minutes must be a positive number", path)
     if cfg.data.n_val < 2 or cfg.data.chunk < 1:
         raise InputError("data.n_val must be >= 2 and data.chunk >= 1", path)
+    arch_types = typing.get_type_hints(Arch)
+    for key, value in cfg.arch.items():
+        kind = arch_types.get(key)  # an unknown key is Arch's TypeError below
+        if kind is tuple:
+            if not (isinstance(value, list) and value
+                    and all(_is_a(v, int) and 1 <= v <= MAX_WIDTH for v in value)):
+                raise InputError(f"'arch.{key}' must be a list of layer widths in 1..{MAX_WIDTH}, got {_short(value)}",
+                                 path)
+        elif kind in _SCALAR_TYPES and not _is_a(value, kind):
+            raise InputError(f"'arch.{key}' must be {_SCALAR_TYPES[kind]}, got {type(value).__name__} "
+                             f"{_short(value)}", path)
+    if not 1 <= cfg.arch.get("latent_dim", 1) <= MAX_WIDTH:
+        raise InputError(f"'arch.latent_dim' must be in 1..{MAX_WIDTH}", path)
     try:
         arch_kwargs(cfg, n_leds=8, n_groups=2)
         Arch(**arch_kwargs(cfg, n_leds=8, n_groups=2))
@@ -211,8 +249,4 @@ def load_config(name_or_path: str) -> TrainConfig:
         p = preset
     if not p.is_file():
         raise InputError("training config file not found", p)
-    try:
-        d = json.loads(p.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"cannot read the config as JSON ({e})", p) from None
-    return config_from_dict(d, p)
+    return config_from_dict(read_json(p), p)

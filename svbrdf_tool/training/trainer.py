@@ -32,6 +32,7 @@ from ..device import load_device
 from ..errors import InputError
 from ..patterns import patterns_sha256, save_patterns
 from ..progress import Progress
+from ..schema import read_json
 from .checkpoint import load_checkpoint, save_checkpoint, save_trained_model, write_json_atomic
 from .config import TrainConfig, arch_kwargs
 from .data import Sampler, ValidationSet
@@ -237,6 +238,22 @@ def _cfg_of(d: dict, where):
     return config_from_dict(d, where)
 
 
+def run_config(run_dir: Path, flag: str) -> dict:
+    """A training run's ``config.json`` (``{"config": {...}, "command": str[, "resumed": [str]]}``), read
+    through :func:`svbrdf_tool.schema.read_json`; anything else is one :class:`InputError` naming ``flag``."""
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise InputError(f"{flag}: no training run here (config.json missing)", run_dir)
+    doc = read_json(path)
+    if not (isinstance(doc, dict) and isinstance(doc.get("config"), dict)
+            and isinstance(doc.get("command", ""), str)
+            and isinstance(doc.get("resumed", []), list)
+            and all(isinstance(c, str) for c in doc.get("resumed", []))):
+        raise InputError(f"{flag}: not a training run's config.json (expected an object with a \"config\" object)",
+                         path)
+    return doc
+
+
 class Trainer:
     """One training run in ``out_dir``.  Use :func:`train`."""
 
@@ -250,6 +267,7 @@ class Trainer:
         self.resume = resume
         self.total_minutes = float(max_minutes if max_minutes is not None else cfg.max_minutes)
         self.command = command or " ".join(["svbrdf-tool", *sys.argv[1:]])
+        self.resumed: list[str] = []  # the commands that resumed this run, after the one that started it
         self.progress = progress
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
         self.device = load_device(cfg.device)
@@ -291,14 +309,19 @@ class Trainer:
                 raise InputError("run directory is not empty: pass --resume to continue it, or choose a new --out",
                                  self.out)
             raise InputError("output directory is not empty and is no training run", self.out)
-        if self.resume and (self.out / "config.json").exists():
-            import json
-
-            old = json.loads((self.out / "config.json").read_text())
-            if old.get("config") != cfg.to_json():
+        run_doc = {"config": cfg.to_json(), "command": self.command}
+        if self.resume and existing:
+            # --resume continues a training run and nothing else: a folder with files but no run
+            # config.json is refused (it would be written into); an empty or new folder starts fresh
+            old = run_config(self.out, "--resume")
+            if old["config"] != cfg.to_json():
                 raise InputError("--resume with a different config than the run was started with", self.out)
+            # the command that started the run stays the run's command; resumptions are listed after it
+            run_doc = {**run_doc, "command": old.get("command", self.command),
+                       "resumed": [*old.get("resumed", []), self.command]}
+            self.command, self.resumed = run_doc["command"], run_doc["resumed"]
         (self.out / "checkpoints").mkdir(exist_ok=True)
-        write_json_atomic(self.out / "config.json", {"config": cfg.to_json(), "command": self.command})
+        write_json_atomic(self.out / "config.json", run_doc)
         tune_process(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.sampler = self._sampler or Sampler(self.device, cfg.data, self.torch_device)
@@ -481,16 +504,14 @@ class Trainer:
         ``same`` lists the config sections that must equal this config's; the AE widths (and for
         the main phase the network's shape) must match in any case.  One clear line otherwise.
         """
-        import json
-
         ckpt = src / "checkpoints" / f"{phase}.pt"
         if not ckpt.is_file() or not (src / "config.json").is_file():
             raise InputError(f"{flag}: no {phase} checkpoint here (checkpoints/{phase}.pt, config.json)", src)
+        doc = run_config(src, flag)
+        other = doc["config"]
         try:
-            doc = json.loads((src / "config.json").read_text())
-            other = doc["config"]
             a_other = Arch(**arch_kwargs(_cfg_of(other, src), self.device.n_leds, self.device.n_groups)).to_json()
-        except (OSError, ValueError, KeyError, TypeError) as e:
+        except (ValueError, KeyError, TypeError) as e:
             raise InputError(f"{flag}: cannot read config.json ({e})", src) from None
         mine, a_mine = self.cfg.to_json(), self.arch.to_json()
         keys = self.AE_KEYS + (self.MAIN_KEYS if phase == "main" else ())
@@ -591,12 +612,7 @@ class Trainer:
 
     @staticmethod
     def _run_command(src: Path):
-        import json
-
-        try:
-            return json.loads((src / "config.json").read_text()).get("command")
-        except (OSError, ValueError, AttributeError):
-            return None
+        return run_config(src, "the run").get("command")
 
     # -- outputs ---------------------------------------------------------------
 
@@ -625,6 +641,7 @@ class Trainer:
             "format": "svbrdf-tool/training-card",
             "version": 1,
             "command": self.command,
+            **({"resumed": self.resumed} if self.resumed else {}),
             "config": cfg.name,
             "config_description": cfg.description,
             "seed": cfg.seed,

@@ -594,29 +594,9 @@ def _batch_case(capfd, bases, data):
                   [earlier, bases["scan"]], batch=True)
 
 
-@pytest.fixture(scope="module")
-def config_reader_safe(bases) -> bool:
-    """True once load_config refuses 100,000 nested brackets with an InputError (it reads with json.loads now)."""
-    from svbrdf_tool.errors import InputError
-    from svbrdf_tool.training.config import load_config
-
-    deep = bases["tmp"] / "deep-config.json"
-    deep.write_text("[" * 100_000 + "]" * 100_000)
-    try:
-        load_config(deep)
-    except InputError:
-        return True
-    except RecursionError:
-        return False
-    return False
-
-
-def test_fuzz_training_config(capfd, bases, config_reader_safe):
+def test_fuzz_training_config(capfd, bases):
     """``load_config`` of a mutated training config: a config or a one-line SvbrdfError (library level: the CLI
     would start training on a valid one)."""
-    if not config_reader_safe:
-        pytest.xfail("svbrdf_tool/training/config.py load_config reads with json.loads, "
-                     "not svbrdf_tool.schema.read_json")
     campaign("config", _config_case, capfd, bases)
 
 
@@ -637,8 +617,6 @@ def _config_case(capfd, bases, data):
     shutil.rmtree(ws)
 
 
-@pytest.mark.xfail(strict=True, reason="svbrdf_tool/training/config.py load_config still calls json.loads; once it "
-                                       "calls svbrdf_tool.schema.read_json this passes: remove this mark")
 def test_training_config_nested_100000_deep_is_one_line(capfd, bases, tmp_path):
     cfg = tmp_path / "deep.json"
     cfg.write_text("[" * 100_000 + "]" * 100_000)

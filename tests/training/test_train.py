@@ -130,6 +130,31 @@ def test_refuses_nonempty_out_and_changed_config(tmp_path):
         train(dataclasses.replace(cfg, seed=3), tmp_path / "r", resume=True, progress=False)
 
 
+def test_resume_continues_runs_only(tmp_path):
+    """--resume writes into a training run, a new folder or an empty one, never into another folder's files; the
+    run keeps the command that started it and lists the resumptions after it."""
+    cfg = _small()
+    other = tmp_path / "scan" / "frames"
+    other.mkdir(parents=True)
+    (other / "0000.exr").write_bytes(b"frame")
+    with pytest.raises(InputError, match="no training run here"):
+        train(cfg, other, resume=True, progress=False)
+    assert sorted(p.name for p in other.iterdir()) == ["0000.exr"]
+    (other / "config.json").write_text('{"config": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(InputError, match="nested deeper"):
+        train(cfg, other, resume=True, progress=False)
+    (other / "config.json").write_text('{"settings": {}}')
+    with pytest.raises(InputError, match="not a training run"):
+        train(cfg, other, resume=True, progress=False)
+    assert sorted(p.name for p in other.iterdir()) == ["0000.exr", "config.json"]
+
+    train(cfg, tmp_path / "fresh", resume=True, progress=False, command="first")  # new folder: starts
+    card = train(cfg, tmp_path / "fresh", resume=True, progress=False, command="again")
+    doc = json.loads((tmp_path / "fresh" / "config.json").read_text())
+    assert doc["command"] == card["command"] == "first"
+    assert doc["resumed"] == card["resumed"] == ["again"]
+
+
 class _Evil:
     def __reduce__(self):
         return (print, ("pickle ran",))
