@@ -34,7 +34,8 @@ from svbrdf_tool.device import load_device
 from svbrdf_tool.fitting import FitConfig, fit_lumitexels, shutdown_pool
 from svbrdf_tool.fitting.diffuse import GroupLayout
 from svbrdf_tool.fitting.reference import fit_reference_texel
-from svbrdf_tool.fitting.synthetic import angle_deg, canonical_truth, random_texels, render
+from svbrdf_tool.fitting.synthetic import angle_deg, canonical_truth, render
+from svbrdf_tool.physics.sampling import random_materials
 from svbrdf_tool.physics import Rig
 
 CONFIGS = {"default": FitConfig(), "accurate": FitConfig.accurate()}
@@ -115,7 +116,7 @@ def main(argv=None):
 
     dev = load_device(a.device)
     rig64, rig32 = Rig.from_device(dev, dtype=np.float64), Rig.from_device(dev)
-    p = random_texels(a.texels, seed=a.seed)
+    p = random_materials(a.texels, seed=a.seed)
     t0 = time.perf_counter()
     dg, sp = render(rig64, p, noise=a.noise, seed=a.seed + 1)
     print(f"rendered {a.texels} texels in {time.perf_counter() - t0:.1f} s; load average {os.getloadavg()}, "

@@ -8,7 +8,7 @@ one thread, it times
   simulator's old path),
 - ``full_basis(rig, ...) @ W`` (the fit's float32 all-LED basis, blocks of 8
   points; the old RGB-albedo path),
-- ``pattern_basis(rig, ..., W)`` (:mod:`svbrdf_tool.fitting.patterned`), with the
+- ``pattern_basis(rig, ..., W)`` (:mod:`svbrdf_tool.physics.patterned`), with the
   device's LED colours (gray on the built-in devices: 12 distinct columns) and
   with coloured LEDs (36 distinct columns),
 
@@ -34,10 +34,10 @@ import numpy as np  # noqa: E402
 
 from svbrdf_tool.device import load_device  # noqa: E402
 from svbrdf_tool.fitting.albedo import rgb_albedo  # noqa: E402
-from svbrdf_tool.fitting.forward import full_basis, orthonormal_frame  # noqa: E402
-from svbrdf_tool.fitting.patterned import pattern_basis  # noqa: E402
-from svbrdf_tool.fitting.synthetic import random_texels  # noqa: E402
-from svbrdf_tool.physics import Rig, lumitexel_basis  # noqa: E402
+from svbrdf_tool.physics import Rig, frame_matrix, lumitexel_basis  # noqa: E402
+from svbrdf_tool.physics.kernels import full_basis  # noqa: E402
+from svbrdf_tool.physics.patterned import pattern_basis  # noqa: E402
+from svbrdf_tool.physics.sampling import random_materials  # noqa: E402
 
 
 def best_of(fn, repeat):
@@ -77,14 +77,14 @@ def main(argv=None):
     dev = load_device(a.device)
     rig = Rig.from_device(dev)  # float32, as the pipeline builds it
     L, n = dev.n_leds, a.points
-    p = random_texels(n, seed=0)
+    p = random_materials(n, seed=0)
     rng = np.random.default_rng(1)
     P = rng.integers(0, 256, (a.patterns, L)) / 255.0
     rgb = np.asarray(dev.led_intensity, np.float64)
     W = np.ascontiguousarray((P.T[:, :, None] * (rgb / rgb.mean(1, keepdims=True))[:, None, :]).reshape(L, -1))
     W32 = W.astype(np.float32)
     W_col = W * np.tile([1.2, 1.0, 0.8], a.patterns)[None, :]
-    frame = orthonormal_frame(p["normal"], p["tangent"])
+    frame = frame_matrix(p["normal"], p["tangent"])
     ax32, ay32 = p["ax"].astype(np.float32), p["ay"].astype(np.float32)
     pos32, nrm32, tan32 = (p[k].astype(np.float32) for k in ("pos", "normal", "tangent"))
     pairs = n * L
@@ -119,7 +119,7 @@ def main(argv=None):
         print(f"largest difference from {k} (relative to the row's max): diffuse {dA:.1e}, specular {dB:.1e}")
 
     m = a.albedo_texels
-    q = random_texels(m, seed=2)
+    q = random_materials(m, seed=2)
     meas = rng.uniform(0.0, 1.0, (m, a.patterns, 3))
     report["rgb_albedo"] = {"texels": m, "patterns": a.patterns}
     for label, led in (("gray LEDs", None), ("coloured LEDs", np.tile([1.2, 1.0, 0.8], (L, 1)))):

@@ -37,10 +37,10 @@ ORACLE_NOISE = 0.02  # relative, per lumitexel entry (as the fitting benchmark a
 
 def texel_sets(device, n: int, materials, seed: int = 0) -> dict:
     """name -> dict of ground-truth arrays (pos, normal, tangent, ax, ay, rho_d, rho_s), gray albedos."""
-    from svbrdf_tool.fitting.synthetic import random_texels
+    from svbrdf_tool.physics.sampling import random_materials
     from svbrdf_tool.simulate.materials import procedural_material
 
-    sets = {"training distribution": random_texels(n, seed, max_tilt_deg=40.0)}
+    sets = {"training distribution": random_materials(n, seed, max_tilt_deg=40.0)}
     rng = np.random.default_rng(seed + 1)
     R = 256
     pos_all = device.texel_positions_mm(R)

@@ -49,9 +49,9 @@ def errors(fit, t) -> dict:
 
 def invented_material(n: int, seed: int) -> dict:
     """A material none of the procedural five is: rough-to-glossy, tinted, normals up to 35 degrees."""
-    from svbrdf_tool.fitting.synthetic import random_texels
+    from svbrdf_tool.physics.sampling import random_materials
 
-    t = random_texels(n, seed, max_tilt_deg=35.0)
+    t = random_materials(n, seed, max_tilt_deg=35.0)
     rng = np.random.default_rng(seed + 1)
     t["rho_d"] = rng.uniform(0.05, 0.6, n)
     t["rho_s"] = rng.uniform(0.2, 3.0, n)
@@ -69,7 +69,7 @@ def main(argv=None):
     from svbrdf_tool.device import load_device
     from svbrdf_tool.fitting import FitConfig, fit_lumitexels
     from svbrdf_tool.fitting.refine import RefineConfig
-    from svbrdf_tool.fitting.synthetic import random_texels
+    from svbrdf_tool.physics.sampling import random_materials
     from svbrdf_tool.inference import load_model
     from svbrdf_tool.physics import Rig
 
@@ -86,7 +86,7 @@ def main(argv=None):
                           dataclasses.replace(base, sigma_rot_deg=s_rot, sigma_log_alpha=s_la)))
     sweep.append(("default, no photometric stereo", dataclasses.replace(base, photometric_stereo=False)))
     sweep.append(("default, 12 iterations", dataclasses.replace(base, iterations=12)))
-    sets = {"training distribution (held out)": random_texels(args.texels, args.seed, max_tilt_deg=40.0),
+    sets = {"training distribution (held out)": random_materials(args.texels, args.seed, max_tilt_deg=40.0),
             "invented material": invented_material(args.texels, args.seed + 50)}
     print(f"default: {base}")
     for name, t in sets.items():

@@ -1,8 +1,23 @@
-"""Helpers shared by the process pools (fitting workers, simulator workers, batch jobs)."""
+"""Helpers shared by the process pools (fitting workers, simulator workers, batch jobs).
+
+What every pool of the package needs from the operating system, whatever it runs:
+children that start with one BLAS thread (:func:`single_threaded_children`) and
+without a Ctrl-C of their own (:func:`sigint_blocked`, :func:`worker_signals`), that
+end with their parent (:func:`end_with_parent`), a spawn context that records the
+processes an executor starts so that they can be ended at once
+(:class:`RecordingSpawnContext`), and one BLAS thread in the in-process paths
+(:func:`blas_single_threaded`).  The fit's own pool (its shared pool, shared memory
+and tasks) is :mod:`svbrdf_tool.fitting.pool`.
+"""
 
 import contextlib
+import ctypes
+import multiprocessing
 import os
+import signal
 import threading
+from multiprocessing import resource_tracker
+from multiprocessing.connection import wait
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
                "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
@@ -45,10 +60,6 @@ def sigint_blocked():
     waiting at a barrier, holding the terminal's pipes).  A recorded SIGINT is raised
     again, through the handler in place before, when the block ends.
     """
-    import signal
-
-    from multiprocessing import resource_tracker
-
     deferred = []
     handler = None
     if threading.current_thread() is threading.main_thread():
@@ -68,6 +79,39 @@ def sigint_blocked():
                 signal.raise_signal(signal.SIGINT)
 
 
+class RecordingSpawnContext:
+    """The ``spawn`` multiprocessing context, recording every process started through it.
+
+    Give it as ``mp_context`` to a ``concurrent.futures.ProcessPoolExecutor``: the
+    executor starts its workers with the context's ``Process``, so :attr:`processes`
+    holds them (the executor keeps its own list private) and they can be ended at once,
+    which ``shutdown`` does not do to a running task.  Everything else is the spawn
+    context's.
+    """
+
+    def __init__(self):
+        self._base = multiprocessing.get_context("spawn")
+        self.processes: list = []
+
+    def Process(self, *args, **kwargs):  # noqa: N802  (the context's name)
+        proc = self._base.Process(*args, **kwargs)
+        self.processes.append(proc)
+        return proc
+
+    def __getattr__(self, name):
+        return getattr(self._base, name)
+
+
+def end_processes(processes, timeout_s: float = 10.0) -> None:
+    """Terminate each live process of ``processes`` (SIGTERM), then wait up to ``timeout_s`` for each."""
+    processes = list(processes)
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in processes:
+        proc.join(timeout=timeout_s)
+
+
 def end_with_parent(action=None) -> None:
     """In a pool worker: end this process as soon as its parent process has ended.
 
@@ -81,9 +125,6 @@ def end_with_parent(action=None) -> None:
     calls ``action``, by default ``os._exit(1)`` (pool workers write nothing that
     needs cleaning up).  A no-op in a process that is not a multiprocessing child.
     """
-    import multiprocessing
-    from multiprocessing.connection import wait
-
     parent = multiprocessing.parent_process()
     if parent is None:
         return
@@ -100,8 +141,6 @@ def end_with_parent(action=None) -> None:
 def worker_signals(on_parent_end=None) -> None:
     """The start of every pool worker: Ctrl-C is left to the parent (SIGINT ignored), which
     ends the workers itself; and the worker ends with its parent (:func:`end_with_parent`)."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     end_with_parent(on_parent_end)
 
@@ -116,8 +155,6 @@ _OPENBLAS_SYMBOLS = (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_n
 
 def _openblas_controls() -> list:
     """``(set, get)`` ctypes functions of each OpenBLAS library loaded in this process (Linux; else [])."""
-    import ctypes
-
     found = []
     try:
         with open("/proc/self/maps") as f:

@@ -7,6 +7,9 @@
   instead of comparing against them (goldens change only on purpose).  Stored as
   ``config.regen_goldens`` (bool); the ``regen_goldens`` fixture returns it and
   ``golden_dir`` is the folder the references live in.
+- ``device12288``, ``rig64``, ``rig32``: the paper's device and its rigs (float64
+  renders ground truth, float32 is what a pipeline builds), for the physics and
+  fitting tests.
 - The ``slow`` marker (a test over about 5 s here) is declared in pyproject.toml.
 """
 
@@ -125,6 +128,29 @@ def single_torch_thread():
         yield
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def device12288():
+    from svbrdf_tool.device import load_device
+
+    return load_device("builtin:lightstage-12288")
+
+
+@pytest.fixture(scope="session")
+def rig64(device12288):
+    """float64 rig: renders the ground truth."""
+    from svbrdf_tool.physics import Rig
+
+    return Rig.from_device(device12288, dtype=np.float64)
+
+
+@pytest.fixture(scope="session")
+def rig32(device12288):
+    """float32 rig, as a pipeline builds it (``Rig.from_device(device)``)."""
+    from svbrdf_tool.physics import Rig
+
+    return Rig.from_device(device12288)
 
 
 # --------------------------------------------------------------------------- pipeline fixtures

@@ -31,7 +31,7 @@ def chunks(tiny_model_dir, mini_scan_dir):
 
 
 def _processor(chunks, workers):
-    from svbrdf_tool.reconstruct import ChunkProcessor
+    from svbrdf_tool.chunks import ChunkProcessor
 
     net, rig, patterns, led_rgb, _ = chunks
     return ChunkProcessor(net, rig, patterns, net.n_experts, workers=workers, led_intensity_rgb=led_rgb)
@@ -47,8 +47,8 @@ def test_pipelined_results_equal_the_chunk_by_chunk_results(chunks):
     for a, b in zip(plain, piped):
         for k in ("normal", "tangent", "roughness", "rho_d", "rho_s", "expert", "gate", "cost", "counts",
                   "lum_sum", "lum_counts", "status_counts"):
-            assert np.array_equal(a[k], b[k]), k
-        assert a["sparse"] == b["sparse"]
+            assert np.array_equal(getattr(a, k), getattr(b, k)), k
+        assert a.sparse == b.sparse and a.sparse is not None
 
 
 def test_a_buffer_is_not_overwritten_while_its_fit_reads_it(chunks, monkeypatch):
@@ -59,7 +59,7 @@ def test_a_buffer_is_not_overwritten_while_its_fit_reads_it(chunks, monkeypatch)
     changed = []
 
     def slow_fit(inferred, positions_mm, rgb):
-        spec = inferred["out"]["specular"]
+        spec = inferred.outputs["specular"]
         before = spec.copy()
         time.sleep(0.3)  # the next chunk is decoded meanwhile
         res = plain(inferred, positions_mm, rgb)
@@ -75,7 +75,7 @@ def test_pipelined_with_one_worker_runs_the_chunks_in_turn(chunks):
     proc = _processor(chunks, workers=1)
     parts = chunks[-1][:2]
     piped = list(proc.pipelined(parts))
-    assert [r["normal"].shape[0] for r in piped] == [c[0].shape[0] for c in parts]
+    assert [len(r) for r in piped] == [c[0].shape[0] for c in parts]
 
 
 def test_an_error_in_a_fit_reaches_the_caller_and_stops_the_pipeline(chunks):
@@ -103,24 +103,25 @@ def test_specular_out_is_zeroed_and_filled_like_a_fresh_array(chunks):
 
 def test_the_fit_reuses_its_shared_memory_and_shutdown_frees_it():
     from svbrdf_tool.device import load_device
-    from svbrdf_tool.fitting import fit, fit_lumitexels, shutdown_pool
-    from svbrdf_tool.fitting.synthetic import random_texels, render
+    from svbrdf_tool.fitting import FitConfig, fit_lumitexels, pool, shutdown_pool
+    from svbrdf_tool.fitting.synthetic import render
+    from svbrdf_tool.physics.sampling import random_materials
     from svbrdf_tool.physics import Rig
 
     rig = Rig.from_device(load_device("builtin:lightstage-mini"))
-    p = random_texels(600, seed=3)
+    p = random_materials(600, seed=3)
     dg, sp = render(Rig.from_device(load_device("builtin:lightstage-mini"), dtype=np.float64), p, noise=0.02, seed=4)
-    cfg = fit.FitConfig(chunk=200)
+    cfg = FitConfig(chunk=200)
     one = fit_lumitexels(rig, p["pos"], dg, sp, workers=1, config=cfg)
     try:
         first = fit_lumitexels(rig, p["pos"], dg, sp, workers=2, config=cfg)
-        kept = [b.name for b in fit._SHM_FREE]
+        kept = pool.kept_blocks()
         assert len(kept) == 1
         second = fit_lumitexels(rig, p["pos"][:400], dg[:400], sp[:400], workers=2, config=cfg)  # smaller: same block
-        assert [b.name for b in fit._SHM_FREE] == kept
+        assert pool.kept_blocks() == kept
         for k in ("normal", "tangent", "ax", "ay", "rho_s_gray"):
             assert np.array_equal(getattr(first, k), getattr(one, k)), k
             assert np.array_equal(getattr(second, k), getattr(one, k)[:400]), k
     finally:
         shutdown_pool()
-    assert fit._SHM_FREE == []
+    assert pool.kept_blocks() == []

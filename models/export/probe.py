@@ -1,35 +1,28 @@
 """Probe inputs for export checks, parity tests and benchmarks: simulated measurements of random materials.
 
 Texels on the flat sample (docs/design.md section 2) with random anisotropic GGX
-parameters (the training ranges of Kang et al. 2019, docs/training.md: alphas log-uniform
-in [0.006, 0.503], rho_d in [0, 1], rho_s in [0, 10], normals within ``max_tilt_deg``
-of +z), rendered with the shared physics and measured with the model's patterns:
-the inputs a real scan gives, so the gating routes them as it would in use.
+parameters (:func:`svbrdf_tool.physics.sampling.random_materials`, the sampler the
+fitting checks use, with normals within :data:`MAX_TILT_DEG` of +z), rendered with
+the shared physics and measured with the model's patterns: the inputs a real scan
+gives, so the gating routes them as it would in use.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_D_MAX, RHO_S_MAX, Rig, full_lumitexel, lumitexels
+from ..physics import Rig, full_lumitexel, lumitexels
+from ..physics.sampling import random_materials
+
+MAX_TILT_DEG = 45.0
+"""Largest angle of a probe texel's normal from +z, degrees."""
+_FIELDS = ("pos", "normal", "tangent", "ax", "ay", "rho_d", "rho_s")  # the argument order of lumitexels
 
 
-def random_materials(rng, n: int, sample_size_mm=(200.0, 200.0), max_tilt_deg: float = 45.0):
-    """``(positions_mm, normal, tangent, ax, ay, rho_d, rho_s)`` for ``n`` random texels (float64)."""
-    w, h = (float(v) for v in sample_size_mm)
-    pos = np.stack([rng.uniform(-w / 2, w / 2, n), rng.uniform(-h / 2, h / 2, n), np.zeros(n)], 1)
-    tilt = np.radians(max_tilt_deg) * np.sqrt(rng.random(n))
-    az = rng.uniform(0, 2 * np.pi, n)
-    normal = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], 1)
-    t0 = rng.standard_normal((n, 3))
-    tangent = t0 - (t0 * normal).sum(1, keepdims=True) * normal
-    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-    la, lb = np.log(ALPHA_MIN), np.log(ALPHA_MAX)
-    ax = np.exp(rng.uniform(la, lb, n))
-    ay = np.exp(rng.uniform(la, lb, n))
-    rho_d = rng.uniform(0, RHO_D_MAX, n)
-    rho_s = rng.uniform(0, RHO_S_MAX, n)
-    return pos, normal, tangent, ax, ay, rho_d, rho_s
+def _materials(device, n: int, rng) -> list:
+    """The random materials' arrays in the argument order of :func:`~svbrdf_tool.physics.lumitexels`, float32."""
+    m = random_materials(n, rng, max_tilt_deg=MAX_TILT_DEG, sample_size_mm=device.sample_size_mm)
+    return [m[k].astype(np.float32) for k in _FIELDS]
 
 
 def simulated_measurements(device, patterns, n: int, rng, chunk: int = 2048, with_positions: bool = False):
@@ -39,7 +32,7 @@ def simulated_measurements(device, patterns, n: int, rng, chunk: int = 2048, wit
     """
     rig = Rig.from_device(device)
     P = np.asarray(patterns, np.float64)
-    mats = [a.astype(np.float32) for a in random_materials(rng, n, device.sample_size_mm)]
+    mats = _materials(device, n, rng)
     out = np.empty((n, P.shape[0]), np.float32)
     for s in range(0, n, chunk):
         sl = slice(s, min(s + chunk, n))
@@ -51,7 +44,7 @@ def simulated_batch(device, patterns, n: int, rng, chunk: int = 2048):
     """``(measurements (n, K), diffuse (n, G), specular (n, L))`` float32: inputs and their true lumitexels."""
     rig = Rig.from_device(device)
     P = np.asarray(patterns, np.float32)
-    mats = [a.astype(np.float32) for a in random_materials(rng, n, device.sample_size_mm)]
+    mats = _materials(device, n, rng)
     m = np.empty((n, P.shape[0]), np.float32)
     d = np.empty((n, device.n_groups), np.float32)
     s = np.empty((n, device.n_leds), np.float32)

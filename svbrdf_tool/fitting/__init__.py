@@ -3,7 +3,9 @@
 Entry point: :func:`fit_lumitexels` (see :mod:`.fit` for the method and the
 output conventions).  Parts: :mod:`.diffuse` (normal and gray rho_d),
 :mod:`.leds` (the LEDs of the lobe), :mod:`.init` (closed-form lobe),
-:mod:`.lm` (batched Levenberg-Marquardt), :mod:`.albedo` (RGB albedos),
+:mod:`.lm` (batched Levenberg-Marquardt) with :mod:`.derivatives` (its Jacobian),
+:mod:`.albedo` (RGB albedos), :mod:`.refine` (the measurement-space refinement),
+:mod:`.pool` (the worker processes and their shared memory),
 :mod:`.reference` (the per-texel L-BFGS-B fit of Kang et al., for comparison),
 :mod:`.synthetic` (lumitexels of known parameters, for checks).  docs/fitting.md
 has the method, the conventions and the measured figures.
@@ -22,8 +24,8 @@ from .fit import (
     FitResult,
     canonical_frame,
     fit_lumitexels,
-    shutdown_pool,
 )
+from .pool import shutdown_pool
 
 __all__ = [
     "fit_lumitexels",

@@ -9,7 +9,7 @@ channel c is linear in that channel's albedos (docs/design.md section 3)::
 with ``D_l, S_l`` the unit-albedo diffuse and specular lumitexels of the shared
 physics on all L LEDs (equal to :func:`svbrdf_tool.physics.lumitexel_basis`; they
 carry the gray LED intensity ``I_l``) and ``I_lc`` the LED's intensity in channel
-c.  ``a`` and ``b`` come straight from :func:`svbrdf_tool.fitting.patterned.pattern_basis`
+c.  ``a`` and ``b`` come straight from :func:`svbrdf_tool.physics.patterned.pattern_basis`
 with the weights ``P_kl (I_lc / I_l)`` (the lumitexels are never formed).  Each channel
 is a 2-unknown least-squares problem under bounds ``0 <= rho <= hi``; its exact
 solution is found by enumerating the active sets: the unconstrained minimum if
@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..physics import frame_matrix
 from ..physics.lumitexel import Rig
-from .forward import orthonormal_frame
-from .patterned import pattern_basis
+from ..physics.patterned import pattern_basis
 
 
 def box_lsq_2(H, g, lo, hi):
@@ -119,7 +119,7 @@ def rgb_albedo(
     patterns : (K, L) pattern values in [0, 1]
     led_intensity_rgb : (L, 3) or None; None means every channel has the gray intensity
     upper : upper bounds of (rho_d, rho_s); ``None`` entries mean unbounded
-    block : texels per call of :func:`~svbrdf_tool.fitting.patterned.pattern_basis` (bounds the (block, 3, K) arrays;
+    block : texels per call of :func:`~svbrdf_tool.physics.patterned.pattern_basis` (bounds the (block, 3, K) arrays;
         the per-LED work runs in its own cache-sized blocks)
 
     return_basis : also return ``(a, b)``, each (N, 3, K): the unit-albedo diffuse and specular
@@ -143,7 +143,7 @@ def rgb_albedo(
     basis = (np.zeros((N, 3, K)), np.zeros((N, 3, K))) if return_basis else None
     for s in range(0, N, block):
         sl = slice(s, min(s + block, N))
-        frame = orthonormal_frame(np.asarray(normal[sl], np.float64), np.asarray(tangent[sl], np.float64))
+        frame = frame_matrix(np.asarray(normal[sl], np.float64), np.asarray(tangent[sl], np.float64))
         a, b = pattern_basis(rig, np.asarray(positions_mm[sl], np.float64), frame, np.asarray(ax[sl]), np.asarray(ay[sl]),
                              weights)
         n = a.shape[0]

@@ -101,7 +101,7 @@ def group_basis(rig: Rig, layout: GroupLayout, positions_mm):
     return _group_sums(wi, g, layout)
 
 
-def _catmull_rom(t):
+def catmull_rom(t):
     """Cubic convolution weights (..., 4) for fractional positions ``t`` in [0, 1)."""
     t2, t3 = t * t, t * t * t
     return np.stack([(-t3 + 2 * t2 - t) / 2, (3 * t3 - 5 * t2 + 2) / 2, (-3 * t3 + 4 * t2 + t) / 2, (t3 - t2) / 2], -1)
@@ -119,8 +119,8 @@ def bicubic(values, x0: float, y0: float, spacing: float, positions_mm) -> np.nd
     fy = (p[:, 1] - y0) / spacing
     ix = np.clip(np.floor(fx).astype(int), 1, nx - 3)
     iy = np.clip(np.floor(fy).astype(int), 1, ny - 3)
-    wx = _catmull_rom(fx - ix)  # (N, 4)
-    wy = _catmull_rom(fy - iy)
+    wx = catmull_rom(fx - ix)  # (N, 4)
+    wy = catmull_rom(fy - iy)
     off = np.arange(-1, 3)
     flat = ((iy[:, None] + off)[:, :, None] * nx + (ix[:, None] + off)[:, None, :]).reshape(-1, 16)
     w = (wy[:, :, None] * wx[:, None, :]).reshape(-1, 1, 16).astype(values.dtype)
@@ -133,6 +133,28 @@ def lattice(lo_xy, hi_xy, spacing_mm: float):
     lo_i = np.floor(np.asarray(lo_xy, float) / h).astype(int) - 1
     hi_i = np.floor(np.asarray(hi_xy, float) / h).astype(int) + 2
     return lo_i, hi_i - lo_i + 1
+
+
+def reuse_nodes(values: np.ndarray, lo_i, previous) -> np.ndarray:
+    """Copy into ``values`` the nodes of ``previous`` that lie on its lattice; returns the nodes still to compute.
+
+    ``values`` (ny, nx, C) are the nodes of a new table whose node (0, 0) has the lattice index
+    ``lo_i`` (2,), as :func:`lattice` gives it; ``previous`` is None or a table (``x0, y0, spacing,
+    values``) of the same quantity, plane and spacing.  Returns the (ny, nx) bool mask of the
+    nodes it did not hold.
+    """
+    todo = np.ones(values.shape[:2], bool)
+    if previous is None:
+        return todo
+    p0 = np.rint(np.array([previous.x0, previous.y0]) / previous.spacing).astype(int)
+    pn = np.array(previous.values.shape[1::-1])
+    a = np.maximum(lo_i, p0)
+    b = np.minimum(lo_i + np.array(values.shape[1::-1]), p0 + pn)
+    if np.all(b > a):
+        dst = (slice(a[1] - lo_i[1], b[1] - lo_i[1]), slice(a[0] - lo_i[0], b[0] - lo_i[0]))
+        values[dst] = previous.values[a[1] - p0[1] : b[1] - p0[1], a[0] - p0[0] : b[0] - p0[0]]
+        todo[dst] = False
+    return todo
 
 
 def covered(positions_mm, x0, y0, spacing, shape, z_mm) -> bool:
@@ -181,17 +203,8 @@ class GroupBasisTable:
         lo_i, n = lattice(lo_xy, hi_xy, h)
         G = layout.size.size
         values = np.zeros((n[1], n[0], G * 4), np.float32)
-        todo = np.ones((n[1], n[0]), bool)
-        if previous is not None and previous.spacing == h and previous.z_mm == float(z_mm):
-            p0 = np.rint(np.array([previous.x0, previous.y0]) / h).astype(int)
-            pn = np.array(previous.values.shape[1::-1])
-            a = np.maximum(lo_i, p0)
-            b = np.minimum(lo_i + n, p0 + pn)
-            if np.all(b > a):
-                values[a[1] - lo_i[1] : b[1] - lo_i[1], a[0] - lo_i[0] : b[0] - lo_i[0]] = previous.values[
-                    a[1] - p0[1] : b[1] - p0[1], a[0] - p0[0] : b[0] - p0[0]
-                ]
-                todo[a[1] - lo_i[1] : b[1] - lo_i[1], a[0] - lo_i[0] : b[0] - lo_i[0]] = False
+        same_lattice = previous is not None and previous.spacing == h and previous.z_mm == float(z_mm)
+        todo = reuse_nodes(values, lo_i, previous if same_lattice else None)
         jj, ii = np.nonzero(todo)
         pts = np.stack([(lo_i[0] + ii) * h, (lo_i[1] + jj) * h, np.full(ii.size, float(z_mm))], -1)
         real = ~layout.pad[None]

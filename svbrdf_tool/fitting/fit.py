@@ -1,4 +1,4 @@
-"""The GGX fit of decoded lumitexels: ``fit_lumitexels`` and its multi-core driver.
+"""The GGX fit of decoded lumitexels: ``fit_lumitexels``, the algorithm stage by stage.
 
 Per texel (docs/design.md sections 3 and 5; Ma et al. 2021, runtime section):
 
@@ -29,15 +29,14 @@ diffuse normal, ``rho_s = 0`` and ``ax = ay = ALPHA_MAX``; texels without a
 diffuse signal get the specular normal (starting from the half vector of the
 brightest LED and the camera) and ``rho_d = 0``.  ``status`` flags each case.
 
-Work is split into chunks of texels; with ``workers > 1`` the chunks go to a
-process pool (spawned processes, one BLAS/OpenMP thread each; the specular
-lumitexels travel through shared memory).  Method, conventions and measured
-figures: docs/fitting.md.
+Work is split into chunks of texels (:func:`fit_chunk` runs the stages above on
+one); with ``workers > 1`` the chunks go to the worker processes of :mod:`.pool`
+(spawned, one BLAS/OpenMP thread each; the specular lumitexels travel through
+shared memory).  Method, conventions and measured figures: docs/fitting.md.
 """
 
 from __future__ import annotations
 
-import atexit
 import hashlib
 import threading
 import weakref
@@ -46,16 +45,18 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .._pools import blas_single_threaded, sigint_blocked, single_threaded_children, worker_signals
-from ..errors import InputError, SvbrdfError
-from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, half_vector, view_direction
+from .._pools import blas_single_threaded
+from ..device.leds import CORE_NEIGHBOURS, LedTables, led_tables
+from ..errors import InputError
+from ..physics import ALPHA_MAX, RHO_D_MAX, RHO_S_MAX, frame_matrix, half_vector, orthogonal_tangent, view_direction
+from ..physics.kernels import led_geometry, specular_local, to_local
 from ..physics.lumitexel import Rig
+from . import pool
 from .albedo import albedo_weights, rgb_albedo
 from .diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis, rho_d_at
-from .forward import gathered_light_geometry, orthonormal_frame, specular_local, to_local
 from .init import ALPHA_START, closed_form_lobe
-from .leds import LedTables, Selection, lit_leds, select_leds
-from .lm import LobeData, LobeState, levenberg_marquardt
+from .leds import Selection, lit_leds, select_leds
+from .lm import N_PARAMS, LobeData, LobeState, levenberg_marquardt
 from .refine import RefineConfig, refine_texels
 
 # status bits (FitResult.status)
@@ -65,6 +66,12 @@ INIT_FALLBACK = 4  #: the closed-form initialisation was rejected; LM started fr
 NOT_CONVERGED = 8  #: the last LM stage stopped while its steps still lowered the cost by > 0.1 %
 NO_SIGNAL = 16  #: neither lumitexel carries a signal (or the camera is below the surface)
 
+SIGMA_LOG_RANGE = (1e-4, 1.0)
+"""Bounds of a texel's noise estimate (RMS log residual per degree of freedom) that scales its normal prior."""
+RHO_S_PEAK_MIN = 1e-9
+"""Smallest ``rho_s`` of the start that matches the brightest LED (where the closed form gave none)."""
+POLISH_SLOTS = 1 << 20
+"""LED slots (texels x LEDs) per block of the polishing stage: its memory is bounded (~1 M slots at a time)."""
 
 
 @dataclass(frozen=True)
@@ -73,8 +80,9 @@ class FitConfig:
 
     k_core_coarse: int = 16
     """LEDs around the peak in the coarse stage."""
-    k_core_fine: int = 48
-    """LEDs around the peak in the fine stage (the coarse core is its nearest part)."""
+    k_core_fine: int = CORE_NEIGHBOURS
+    """LEDs around the peak in the fine stage (the coarse core is its nearest part); at most the device
+    tables' neighbours (:data:`~svbrdf_tool.device.leds.CORE_NEIGHBOURS`, which sparse inference holds whole)."""
     k_spread_coarse: int = 48
     """Subsampled lobe LEDs (above ``tau * max``) in the coarse stage."""
     k_spread_fine: int = 256
@@ -222,7 +230,7 @@ _CACHE_RIGS = 4
 TABLE_MIN_TEXELS = 32  # fewer texels than this use the exact per-LED group basis
 
 
-def _rig_key(rig: Rig) -> str:
+def rig_key(rig: Rig) -> str:
     """A content hash of the rig's geometry (cached per rig object)."""
     entry = _RIG_KEYS.get(id(rig))
     if entry is not None and entry[0]() is rig:
@@ -245,11 +253,11 @@ def _rig_key(rig: Rig) -> str:
 
 
 def _rig_tables(rig: Rig) -> dict:
-    """The per-rig cache entry (LED tables, group layout, interpolation tables); most recent rigs kept."""
-    key = _rig_key(rig)
+    """The per-rig cache entry (group layout, interpolation tables); the most recent rigs kept."""
+    key = rig_key(rig)
     entry = _RIG_TABLES.get(key)
     if entry is None:
-        entry = {"leds": {}, "layout": GroupLayout.build(rig), "tables": {}}
+        entry = {"layout": GroupLayout.build(rig), "tables": {}}
         _RIG_TABLES[key] = entry
         while len(_RIG_TABLES) > _CACHE_RIGS:
             _RIG_TABLES.popitem(last=False)
@@ -257,15 +265,27 @@ def _rig_tables(rig: Rig) -> dict:
     return entry
 
 
-def led_tables(rig: Rig, k: int | None = None) -> LedTables:
-    """The fit's LED selection tables of ``rig`` (cached per rig content), ``k`` core neighbours (default the fine core)."""
-    k = int(k if k is not None else max(FitConfig().k_core_fine, FitConfig().k_core_coarse))
-    with _CACHE_LOCK:
-        entry = _rig_tables(rig)
-        tables = entry["leds"].get(k)
-        if tables is None:
-            tables = entry["leds"][k] = LedTables.build(rig, k)
-    return tables
+def _diffuse_table(rig: Rig, entry: dict, layout: GroupLayout, p: np.ndarray, spacing_mm: float):
+    """The cached interpolated group basis covering the texels ``p`` (N, 3), grown where they leave it.
+
+    None where the texels are not on one plane, or too few to pay for new nodes (the exact
+    per-LED group basis is used then).  Called under ``_CACHE_LOCK``.
+    """
+    if p.shape[0] == 0 or np.ptp(p[:, 2]) >= 1e-6:
+        return None
+    tkey = (float(p[0, 2]), float(spacing_mm))
+    cached = entry["tables"].get(tkey)
+    if cached is not None and cached.covers(p):
+        return cached
+    if p.shape[0] < TABLE_MIN_TEXELS:  # nodes are cached: they pay off over later calls
+        return None
+    lo, hi = p[:, :2].min(0), p[:, :2].max(0)
+    if cached is not None:  # grow the cached table, reusing its nodes
+        lo = np.minimum(lo, [cached.x0 + cached.spacing, cached.y0 + cached.spacing])
+        ny, nx = cached.values.shape[:2]
+        hi = np.maximum(hi, [cached.x0 + (nx - 3) * cached.spacing, cached.y0 + (ny - 3) * cached.spacing])
+    table = entry["tables"][tkey] = GroupBasisTable.build(rig, layout, lo, hi, tkey[0], tkey[1], previous=cached)
+    return table
 
 
 @dataclass
@@ -288,38 +308,14 @@ class FitContext:
 
     @classmethod
     def build(cls, rig: Rig, config: FitConfig, positions_mm, patterns=None, led_intensity_rgb=None) -> "FitContext":
-        k = max(config.k_core_fine, config.k_core_coarse)
         p = np.asarray(positions_mm, np.float64)
+        leds = led_tables(rig.led_positions_mm, max(config.k_core_fine, config.k_core_coarse))
+        refine_leds = None if config.refine is None else led_tables(rig.led_positions_mm, config.refine.k_leds)
         with _CACHE_LOCK:
             entry = _rig_tables(rig)
-            leds = entry["leds"].get(k)
-            if leds is None:
-                leds = entry["leds"][k] = LedTables.build(rig, k)
             layout = entry["layout"]
-            table = None
-            if p.shape[0] > 0 and np.ptp(p[:, 2]) < 1e-6:
-                tkey = (float(p[0, 2]), float(config.table_spacing_mm))
-                cached = entry["tables"].get(tkey)
-                if cached is not None and cached.covers(p):
-                    table = cached
-                else:
-                    lo, hi = p[:, :2].min(0), p[:, :2].max(0)
-                    if cached is not None:  # grow the cached table, reusing its nodes
-                        lo = np.minimum(lo, [cached.x0 + cached.spacing, cached.y0 + cached.spacing])
-                        ny, nx = cached.values.shape[:2]
-                        hi = np.maximum(hi, [cached.x0 + (nx - 3) * cached.spacing, cached.y0 + (ny - 3) * cached.spacing])
-                    if p.shape[0] >= TABLE_MIN_TEXELS:  # nodes are cached: they pay off over later calls
-                        table = GroupBasisTable.build(
-                            rig, layout, lo, hi, tkey[0], tkey[1], previous=cached
-                        )
-                        entry["tables"][tkey] = table
-            refine_leds = None
-            if config.refine is not None:
-                kr = int(config.refine.k_leds)
-                refine_leds = entry["leds"].get(kr)
-                if refine_leds is None:
-                    refine_leds = entry["leds"][kr] = LedTables.build(rig, kr)
-        return cls(rig, config, leds, layout, table, patterns, led_intensity_rgb, refine_leds, _rig_key(rig))
+            table = _diffuse_table(rig, entry, layout, p, config.table_spacing_mm)
+        return cls(rig, config, leds, layout, table, patterns, led_intensity_rgb, refine_leds, rig_key(rig))
 
 
 # ----------------------------------------------------------------------------- canonical frame
@@ -334,20 +330,19 @@ def canonical_frame(frame, ax, ay, iso_tolerance):
     ax, ay = np.where(swap, ay, ax), np.where(swap, ax, ay)
     iso = ax < ay * (1.0 + iso_tolerance)
     if iso.any():
-        fb = orthonormal_frame(n[iso])
+        fb = frame_matrix(n[iso])
         t[iso] = fb[:, :, 0]
     flip = (t[:, 0] < 0) | ((t[:, 0] == 0) & (t[:, 1] < 0))
     t = np.where(flip[:, None], -t, t)
-    t = t - np.sum(t * n, -1, keepdims=True) * n
-    t /= np.linalg.norm(t, axis=-1, keepdims=True)
+    t = orthogonal_tangent(t, n)
     b = np.cross(n, t)
     return t, b, n, ax, ay
 
 
-# ----------------------------------------------------------------------------- one chunk
+# ----------------------------------------------------------------------------- the specular lobe, stage by stage
 def _prior(frame_n, cov, sigma_s, floor_rad):
     """Prior basis (N, 3, 2) and whitening (N, 2, 2) for the normal, scaled by the data noise ``sigma_s``."""
-    fb = orthonormal_frame(frame_n)
+    fb = frame_matrix(frame_n)
     E = fb[:, :, :2]
     C = np.einsum("nki,nkl,nlj->nij", E, cov, E) + (floor_rad**2) * np.eye(2)
     lam, V = np.linalg.eigh(C)
@@ -356,8 +351,34 @@ def _prior(frame_n, cov, sigma_s, floor_rad):
     return E, W * sigma_s[:, None, None]
 
 
+@dataclass
+class _NormalPrior:
+    """The diffuse normal as a Gaussian prior of the lobe fit (its covariance, widened by ``floor_rad``)."""
+
+    normal: np.ndarray  # (N, 3) the diffuse normal
+    cov: np.ndarray  # (N, 3, 3) its least-squares covariance
+    used: np.ndarray  # (N,) bool: texels with a prior
+    floor_rad: float
+
+    def attach(self, data: LobeData, sigma: np.ndarray, texels=slice(None)) -> LobeData:
+        """``data`` (of the ``texels``) with the prior rows, scaled by the texels' noise ``sigma``."""
+        if not self.used.any():
+            return data
+        E, W = _prior(self.normal[texels], self.cov[texels], sigma, self.floor_rad)
+        data.prior_basis = E
+        data.prior_whiten = np.where(self.used[texels, None, None], W, 0.0)
+        return data
+
+
+def _noise_sigma(cost, n_valid):
+    """Per texel the RMS log residual per degree of freedom, ``sqrt(cost / (n - 6))``, in :data:`SIGMA_LOG_RANGE`."""
+    dof = np.maximum(n_valid, N_PARAMS + 1) - N_PARAMS
+    return np.clip(np.sqrt(cost / dof), *SIGMA_LOG_RANGE)
+
+
 def _stage_data(rig, positions, wo, y_full, sel, eps_rel):
-    wi, g = gathered_light_geometry(rig, positions, sel.index)
+    """The LM data of one stage on the LEDs ``sel``, and the selected values ``y`` (N, K) float32."""
+    wi, g = led_geometry(rig, positions, sel.index)
     y = np.take_along_axis(y_full, sel.index, axis=1).astype(np.float32)
     y = np.where(sel.valid, y, np.float32(0))
     eps = eps_rel * np.max(y, axis=1).astype(np.float64) + 1e-30
@@ -366,82 +387,94 @@ def _stage_data(rig, positions, wo, y_full, sel, eps_rel):
     return data, y
 
 
-def _fit_specular(ctx: FitContext, positions, wo, y_full, n_trial, diffuse_ok, diffuse_cov):
-    """The specular lobe of texels that have one; returns per-texel arrays."""
-    cfg = ctx.config
-    rig = ctx.rig
-    N = positions.shape[0]
+def _lobe_subsets(cfg: FitConfig, tables: LedTables, y_full) -> tuple[Selection, Selection]:
+    """The coarse and the fine LED subsets (:func:`.leds.select_leds`); the coarse one keeps the nearest part of the core."""
     coarse, fine = select_leds(
-        y_full, ctx.leds, cfg.k_core_fine, (cfg.k_spread_coarse, cfg.k_spread_fine), cfg.tau,
+        y_full, tables, cfg.k_core_fine, (cfg.k_spread_coarse, cfg.k_spread_fine), cfg.tau,
         restrict=cfg.candidates == "coarse-window",
     )
     kc = cfg.k_core_coarse
     coarse.index = np.concatenate([coarse.index[:, :kc], coarse.index[:, cfg.k_core_fine :]], 1)
     coarse.valid = np.concatenate([coarse.valid[:, :kc], coarse.valid[:, cfg.k_core_fine :]], 1)
-    d1, y1 = _stage_data(rig, positions, wo, y_full, coarse, cfg.eps_rel)
-    # trial frame: the diffuse normal, else the half vector of the brightest LED
-    n_half = half_vector(d1.wi[:, 0], wo)
-    n0 = np.where(diffuse_ok[:, None], n_trial, n_half)
-    frame0 = orthonormal_frame(n0)
+    return coarse, fine
+
+
+def _start_lobe(cfg: FitConfig, data: LobeData, y, valid, wo, n_trial, diffuse_ok):
+    """The lobe's start: ``(state, S, closed_form_ok)``, ``S`` (N, K) its unit-albedo values on the coarse LEDs.
+
+    The closed form (:func:`.init.closed_form_lobe`) from a trial frame (the diffuse normal,
+    else the half vector of the brightest LED), rejected where its normal leaves the diffuse
+    one by more than ``init_max_deviation_deg``; then the trial frame at ``ALPHA_START``, with
+    ``rho_s`` matching the brightest selected LED where the closed form gave none.
+    """
+    N = wo.shape[0]
+    n_half = half_vector(data.wi[:, 0], wo)
+    n_start = np.where(diffuse_ok[:, None], n_trial, n_half)
+    frame_start = frame_matrix(n_start)
     a0 = np.full(N, ALPHA_START)
-    frame, ax, ay, rho_s, ok = closed_form_lobe(d1.wi, d1.g, wo, y1, coarse.valid, frame0, a0, a0, passes=cfg.init_passes)
-    dev_ok = np.sum(frame[:, :, 2] * n0, -1) > np.cos(np.radians(cfg.init_max_deviation_deg))
-    ok &= dev_ok | ~diffuse_ok
-    frame = np.where(ok[:, None, None], frame, frame0)
+    frame, ax, ay, rho_s, ok = closed_form_lobe(data.wi, data.g, wo, y, valid, frame_start, a0, a0,
+                                                passes=cfg.init_passes)
+    near_diffuse = np.sum(frame[:, :, 2] * n_start, -1) > np.cos(np.radians(cfg.init_max_deviation_deg))
+    ok &= near_diffuse | ~diffuse_ok
+    frame = np.where(ok[:, None, None], frame, frame_start)
     ax, ay = np.where(ok, ax, ALPHA_START), np.where(ok, ay, ALPHA_START)
-    # rho_s where the closed form gave none: match the brightest selected LED
-    S = specular_local(to_local(frame, d1.wi), to_local(frame, wo), d1.g, ax, ay)
-    Smax = np.max(np.where(coarse.valid, S, 0.0), axis=1)
-    rho_fb = np.where(Smax > 0, np.max(y1, 1) / np.where(Smax > 0, Smax, 1.0), 1.0)
-    rho_s = np.where(ok & (rho_s > 0), rho_s, np.clip(rho_fb, 1e-9, RHO_S_MAX))
-    state = LobeState(frame, np.log(ax), np.log(ay), np.log(rho_s))
-    use_prior = cfg.normal_prior & diffuse_ok
-    floor_rad = np.radians(cfg.prior_floor_deg)
+    S = specular_local(to_local(frame, data.wi), to_local(frame, wo), data.g, ax, ay)
+    S_peak = np.max(np.where(valid, S, 0.0), axis=1)
+    rho_s_peak = np.where(S_peak > 0, np.max(y, 1) / np.where(S_peak > 0, S_peak, 1.0), 1.0)
+    rho_s = np.where(ok & (rho_s > 0), rho_s, np.clip(rho_s_peak, RHO_S_PEAK_MIN, RHO_S_MAX))
+    return LobeState(frame, np.log(ax), np.log(ay), np.log(rho_s)), S, ok
 
-    def with_prior(data, sigma):
-        if not use_prior.any():
-            return data
-        E, W = _prior(n_trial, diffuse_cov, sigma, floor_rad)
-        data.prior_basis = E
-        data.prior_whiten = np.where(use_prior[:, None, None], W, 0.0)
-        return data
 
-    n_valid1 = np.maximum(coarse.valid.sum(1), 7)
-    r0 = d1.w * (np.log(np.exp(state.ls)[:, None] * S + d1.eps[:, None]) - d1.log_y)
-    sigma0 = np.clip(np.sqrt(np.sum(r0 * r0, 1) / (n_valid1 - 6)), 1e-4, 1.0)
-    d1 = with_prior(d1, sigma0)
-    state, rep1 = levenberg_marquardt(d1, state, cfg.coarse_iterations)
-    sigma1 = np.clip(np.sqrt(rep1.cost / (n_valid1 - 6)), 1e-4, 1.0)
-    d2, _ = _stage_data(rig, positions, wo, y_full, fine, cfg.eps_rel)
-    d2 = with_prior(d2, sigma1)
-    state, rep = levenberg_marquardt(d2, state, cfg.fine_iterations)
-    cost, iters, converged = rep.cost, rep1.iterations + rep.iterations, rep.converged
-    data_cost, n_used = rep.data_cost, fine.valid.sum(1)
+def _polish(ctx: FitContext, positions, wo, y_full, state: LobeState, prior: _NormalPrior, sigma, fine):
+    """The optional last stage on every lit LED (``polish_*`` settings), in place on ``state`` and the fine report ``fine``."""
+    cfg = ctx.config
+    for bucket, sel_all in lit_leds(y_full, ctx.leds, cfg.polish_tau, cfg.polish_cap):
+        step = max(1, POLISH_SLOTS // sel_all.index.shape[1])
+        for s in range(0, bucket.size, step):
+            texels = bucket[s : s + step]
+            sel = Selection(sel_all.index[s : s + step], sel_all.valid[s : s + step])
+            data, _ = _stage_data(ctx.rig, positions[texels], wo[texels], y_full[texels], sel, cfg.eps_rel)
+            data = prior.attach(data, sigma[texels], texels)
+            polished, report = levenberg_marquardt(data, state.take(texels), cfg.polish_iterations)
+            state.put(texels, polished)
+            fine["cost"][texels], fine["data_cost"][texels] = report.cost, report.data_cost
+            fine["n_used"][texels] = sel.valid.sum(1)
+            fine["converged"][texels] |= report.converged
+            fine["iterations"][texels] += report.iterations
+
+
+def _fit_specular(ctx: FitContext, positions, wo, y_full, n_trial, diffuse_ok, diffuse_cov):
+    """The specular lobe of texels that have one: ``(state, cost, rms, iterations, status)`` per texel.
+
+    Stages (module docstring, steps 2-4): the LED subsets, the closed-form start, LM on the
+    coarse subset, LM on the fine one, and the optional polish on every lit LED; the normal
+    prior of each stage is scaled by the noise the previous stage left.
+    """
+    cfg = ctx.config
+    coarse_leds, fine_leds = _lobe_subsets(cfg, ctx.leds, y_full)
+    coarse, y_coarse = _stage_data(ctx.rig, positions, wo, y_full, coarse_leds, cfg.eps_rel)
+    state, S_start, init_ok = _start_lobe(cfg, coarse, y_coarse, coarse_leds.valid, wo, n_trial, diffuse_ok)
+    prior = _NormalPrior(n_trial, diffuse_cov, cfg.normal_prior & diffuse_ok, np.radians(cfg.prior_floor_deg))
+
+    n_coarse = coarse_leds.valid.sum(1)
+    r_start = coarse.w * (np.log(np.exp(state.ls)[:, None] * S_start + coarse.eps[:, None]) - coarse.log_y)
+    coarse = prior.attach(coarse, _noise_sigma(np.sum(r_start * r_start, 1), n_coarse))
+    state, coarse_report = levenberg_marquardt(coarse, state, cfg.coarse_iterations)
+
+    fine, _ = _stage_data(ctx.rig, positions, wo, y_full, fine_leds, cfg.eps_rel)
+    fine = prior.attach(fine, _noise_sigma(coarse_report.cost, n_coarse))
+    state, fine_report = levenberg_marquardt(fine, state, cfg.fine_iterations)
+    last = {"cost": fine_report.cost, "data_cost": fine_report.data_cost, "n_used": fine_leds.valid.sum(1),
+            "converged": fine_report.converged, "iterations": coarse_report.iterations + fine_report.iterations}
+
     if cfg.polish_iterations > 0:
-        n_valid2 = np.maximum(fine.valid.sum(1), 7)
-        sigma2 = np.clip(np.sqrt(rep.cost / (n_valid2 - 6)), 1e-4, 1.0)
-        for bucket, sel_all in lit_leds(y_full, ctx.leds, cfg.polish_tau, cfg.polish_cap):
-            step = max(1, (1 << 20) // sel_all.index.shape[1])  # bounded memory: ~1M LED slots at a time
-            for s in range(0, bucket.size, step):
-                texels = bucket[s : s + step]
-                sel = Selection(sel_all.index[s : s + step], sel_all.valid[s : s + step])
-                d3, _ = _stage_data(rig, positions[texels], wo[texels], y_full[texels], sel, cfg.eps_rel)
-                if use_prior.any():
-                    E, W = _prior(n_trial[texels], diffuse_cov[texels], sigma2[texels], floor_rad)
-                    d3.prior_basis = E
-                    d3.prior_whiten = np.where(use_prior[texels, None, None], W, 0.0)
-                st3, rep3 = levenberg_marquardt(d3, state.take(texels), cfg.polish_iterations)
-                state.put(texels, st3)
-                cost[texels], data_cost[texels] = rep3.cost, rep3.data_cost
-                n_used[texels] = sel.valid.sum(1)
-                converged[texels] |= rep3.converged
-                iters[texels] += rep3.iterations
-    # RMS of the data residuals of the last stage (without the prior rows)
-    rms = np.sqrt(data_cost / np.maximum(n_used, 1))
-    status = np.where(ok, 0, INIT_FALLBACK) | np.where(converged, 0, NOT_CONVERGED)
-    return state, cost, rms, iters, status.astype(np.uint8)
+        _polish(ctx, positions, wo, y_full, state, prior, _noise_sigma(fine_report.cost, last["n_used"]), last)
+    rms = np.sqrt(last["data_cost"] / np.maximum(last["n_used"], 1))  # the last stage's data residuals, no prior rows
+    status = np.where(init_ok, 0, INIT_FALLBACK) | np.where(last["converged"], 0, NOT_CONVERGED)
+    return state, last["cost"], rms, last["iterations"], status.astype(np.uint8)
 
 
+# ----------------------------------------------------------------------------- one chunk
 def _all_finite(a) -> bool:
     """Whether every value of ``a`` is finite; float32 in one pass (their float64 sum cannot overflow)."""
     a = np.asarray(a)
@@ -451,7 +484,12 @@ def _all_finite(a) -> bool:
 
 
 def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb=None) -> dict:
-    """Fit one chunk of texels; returns the :class:`FitResult` fields as a dict of arrays."""
+    """Fit one chunk of texels; returns the :class:`FitResult` fields as a dict of arrays.
+
+    Stages (module docstring): the diffuse fit, the specular lobe where there is one, the
+    canonical frame and ``rho_d`` at the final normal, then the measurement stage (RGB
+    albedos and the optional refinement) when measurements are given.
+    """
     cfg = ctx.config
     rig = ctx.rig
     pos = np.asarray(positions_mm, np.float64)
@@ -466,279 +504,104 @@ def fit_chunk(ctx: FitContext, positions_mm, diffuse, specular, measurements_rgb
     specular = np.maximum(specular, 0)
     wo = view_direction(rig, pos).astype(np.float64)
     wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+
+    # 1. the diffuse fit: normal and gray rho_d
     if ctx.table is not None and ctx.table.covers(pos):
-        A, u, cone = ctx.table(pos)
+        basis = ctx.table(pos)
     else:
-        A, u, cone = group_basis(rig, ctx.layout, pos)
-    dfit = fit_diffuse(A, u, cone, diffuse, wo)
-    y_full = specular
-    ymax = np.max(y_full, axis=1)
-    has_spec = ymax > cfg.specular_floor
+        basis = group_basis(rig, ctx.layout, pos)
+    dfit = fit_diffuse(*basis, diffuse, wo)
     status = np.where(dfit.ok, 0, NO_DIFFUSE).astype(np.uint8)
-    normal = np.where(dfit.ok[:, None], dfit.normal, np.array([0.0, 0.0, 1.0]))
-    frame = orthonormal_frame(normal)
+
+    # 2.-4. the specular lobe of the texels that have one
+    has_spec = np.max(specular, axis=1) > cfg.specular_floor
+    frame = frame_matrix(np.where(dfit.ok[:, None], dfit.normal, np.array([0.0, 0.0, 1.0])))
     ax = np.full(N, ALPHA_MAX)
     ay = np.full(N, ALPHA_MAX)
     rho_s = np.zeros(N)
     idx = np.nonzero(has_spec)[0]
     if idx.size:
-        state, cost, rms, iters, st = _fit_specular(
-            ctx, pos[idx], wo[idx], y_full if idx.size == N else y_full[idx], dfit.normal[idx], dfit.ok[idx],
+        state, cost, rms, iters, lobe_status = _fit_specular(
+            ctx, pos[idx], wo[idx], specular if idx.size == N else specular[idx], dfit.normal[idx], dfit.ok[idx],
             dfit.normal_cov[idx]
         )
         frame[idx] = state.frame
         ax[idx], ay[idx], rho_s[idx] = np.exp(state.la), np.exp(state.lb), np.exp(state.ls)
         out["cost"][idx], out["residual_rms"][idx], out["iterations"][idx] = cost, rms, iters
-        status[idx] |= st
+        status[idx] |= lobe_status
     status |= np.where(has_spec, 0, NO_SPECULAR).astype(np.uint8)
     facing = np.sum(frame[:, :, 2] * wo, -1) > 0
     no_signal = (~dfit.ok & ~has_spec) | ~facing
     status |= np.where(no_signal, NO_SIGNAL, 0).astype(np.uint8)
+
+    # 5.-6. the canonical frame, and rho_d at the final normal where the lobe fit moved it
     t, b, n, ax, ay = canonical_frame(frame, ax, ay, cfg.iso_tolerance)
     rho_d = np.where(dfit.ok, dfit.rho_d, 0.0)
-    moved = np.flatnonzero(dfit.ok & has_spec & ~no_signal)  # the lobe fit moved the normal: rho_d at the final one
+    moved = np.flatnonzero(dfit.ok & has_spec & ~no_signal)
     if moved.size:
-        r, ok = rho_d_at(A[moved], u[moved], cone[moved], diffuse[moved], n[moved])
+        r, ok = rho_d_at(*(part[moved] for part in basis), diffuse[moved], n[moved])
         rho_d[moved] = np.where(ok, r, rho_d[moved])
     rho_s = np.where(no_signal, 0.0, rho_s)
     out.update(normal=n, tangent=t, ax=ax, ay=ay, rho_d_gray=rho_d, rho_s_gray=rho_s)
     out["diffuse_residual_rms"] = np.sqrt(dfit.cost / np.maximum(dfit.n_used, 1))
     out["status"] = status
-    if measurements_rgb is not None:
-        upper = (cfg.rho_d_max, cfg.rho_s_max)
-        rd, rs, res, a0, b0 = rgb_albedo(
-            rig, pos, n, t, ax, ay, measurements_rgb, ctx.patterns, ctx.led_intensity_rgb, upper=upper,
-            return_basis=True
-        )
-        out["rho_d_rgb"], out["rho_s_rgb"], out["rgb_residual"] = rd, rs, res
-        meas = np.asarray(measurements_rgb, np.float64)
-        ch = np.sqrt(np.mean(meas * meas, axis=1))  # (N, 3) each channel's RMS measurement
-        tot = np.sqrt(np.sum(ch * ch, 1))
-        out["residual_before"] = np.where(tot > 0, np.sqrt(np.sum((res * ch) ** 2, 1)) / np.where(tot > 0, tot, 1), 0.0)
-        out["residual_after"] = out["residual_before"].copy()
-        live = np.flatnonzero(~no_signal & (tot > 0))
-        if cfg.refine is not None:  # texels at the noise floor already explain their photographs
-            live = live[out["residual_before"][live] >= cfg.refine.min_residual]
-        if cfg.refine is not None and live.size:
-            hi = np.array([np.inf if u is None else float(u) for u in upper])
-            r = refine_texels(cfg.refine, rig, ctx.rig_key, ctx.layout, ctx.refine_leds.coarse,
-                              ctx.refine_leds.neighbours, albedo_weights(rig, ctx.patterns, ctx.led_intensity_rgb),
-                              pos[live], wo[live], n[live], t[live], ax[live], ay[live], rd[live], rs[live],
-                              meas[live], a0[live], b0[live], hi)
-            frame_r = np.stack([r["tangent"], np.cross(r["normal"], r["tangent"]), r["normal"]], -1)
-            t[live], _, n[live], ax[live], ay[live] = canonical_frame(frame_r, r["ax"], r["ay"], cfg.iso_tolerance)
-            out.update(normal=n, tangent=t, ax=ax, ay=ay)
-            out["rho_d_rgb"][live], out["rho_s_rgb"][live] = r["rho_d"], r["rho_s"]
-            out["residual_after"][live] = r["residual_after"]
-            out["refined"][live] = r["refined"]
-    else:
+    if measurements_rgb is None:
         out["rho_d_rgb"] = np.repeat(rho_d[:, None], 3, 1)
         out["rho_s_rgb"] = np.repeat(rho_s[:, None], 3, 1)
+    else:
+        _measurement_stage(ctx, out, pos, wo, no_signal, measurements_rgb)
     return out
 
 
-# ----------------------------------------------------------------------------- pool
-_WORKER_CTX: FitContext | None = None
-_POOL = None
-_POOL_KEY = None
-_POOL_USERS = 0
-_POOL_LOCK = threading.Lock()
+def _measurement_stage(ctx: FitContext, out: dict, pos, wo, no_signal, measurements_rgb) -> None:
+    """RGB albedos against the measurements (N, K, 3), then the optional refinement; in place on ``out``."""
+    cfg = ctx.config
+    rig = ctx.rig
+    n, t, ax, ay = out["normal"], out["tangent"], out["ax"], out["ay"]
+    upper = (cfg.rho_d_max, cfg.rho_s_max)
+    rho_d, rho_s, rel_residual, basis_d, basis_s = rgb_albedo(
+        rig, pos, n, t, ax, ay, measurements_rgb, ctx.patterns, ctx.led_intensity_rgb, upper=upper, return_basis=True
+    )
+    meas = np.asarray(measurements_rgb, np.float64)
+    out["rho_d_rgb"], out["rho_s_rgb"], out["rgb_residual"] = rho_d, rho_s, rel_residual
+    channel_rms = np.sqrt(np.mean(meas * meas, axis=1))  # (N, 3) each channel's RMS measurement
+    total = np.sqrt(np.sum(channel_rms * channel_rms, 1))
+    residual = np.where(total > 0, np.sqrt(np.sum((rel_residual * channel_rms) ** 2, 1)) / np.where(total > 0, total, 1),
+                        0.0)
+    out["residual_before"] = residual
+    out["residual_after"] = residual.copy()
+    if cfg.refine is None:
+        return
+    live = np.flatnonzero(~no_signal & (total > 0))
+    live = live[residual[live] >= cfg.refine.min_residual]  # texels at the noise floor already explain their photographs
+    if not live.size:
+        return
+    hi = np.array([np.inf if u is None else float(u) for u in upper])
+    r = refine_texels(cfg.refine, rig, ctx.rig_key, ctx.layout, ctx.refine_leds.coarse, ctx.refine_leds.neighbours,
+                      albedo_weights(rig, ctx.patterns, ctx.led_intensity_rgb), pos[live], wo[live], n[live], t[live],
+                      ax[live], ay[live], rho_d[live], rho_s[live], meas[live], basis_d[live], basis_s[live], hi)
+    frame = np.stack([r["tangent"], np.cross(r["normal"], r["tangent"]), r["normal"]], -1)
+    t[live], _, n[live], ax[live], ay[live] = canonical_frame(frame, r["ax"], r["ay"], cfg.iso_tolerance)
+    out["rho_d_rgb"][live], out["rho_s_rgb"][live] = r["rho_d"], r["rho_s"]
+    out["residual_after"][live] = r["residual_after"]
+    out["refined"][live] = r["refined"]
 
 
-def _worker_init(ctx: FitContext, started=None) -> None:
-    global _WORKER_CTX
-    worker_signals()  # Ctrl-C is the parent's: it ends the pool (shutdown_pool)
-    _WORKER_CTX = ctx
-    if started is not None:  # hold every worker until all have started (see _spawn_pool)
-        started.wait(timeout=120)
-
-
-_WORKER_SHM: dict = {}  # name -> SharedMemory attached in this worker, most recently used last
-
-
-def _shared_view(ref):
-    """The array behind ``ref = (name, offset, shape, dtype)``, attaching its shared memory once.
-
-    The parent reuses its blocks from call to call (``_take_block``), so a worker keeps
-    the last ``_WORKER_ATTACHED`` attached (their pages stay mapped) and lets go of older ones.
-    """
-    from multiprocessing import shared_memory
-
-    name, offset, shape, dtype = ref
-    shm = _WORKER_SHM.pop(name, None)
-    if shm is None:
-        while len(_WORKER_SHM) >= _WORKER_ATTACHED:
-            _WORKER_SHM.pop(next(iter(_WORKER_SHM))).close()
-        # the parent owns and unlinks the block (spawned workers share its resource tracker)
-        shm = shared_memory.SharedMemory(name=name)
-    _WORKER_SHM[name] = shm
-    return np.ndarray(shape, dtype=dtype, buffer=shm.buf, offset=offset)
-
-
-def _worker_run(args):
+# ----------------------------------------------------------------------------- work in the pool's workers
+def _fit_task(static: FitContext, args):
+    """One chunk in a worker (:mod:`.pool`): ``(start, fields)``; the specular lumitexels come through shared memory."""
     start, end, table, pos, dif, spe_ref, meas = args
-    ctx = replace(_WORKER_CTX, table=table)
-    spe = _shared_view(spe_ref)[start:end]
-    return start, fit_chunk(ctx, pos, dif, spe, meas)
+    spe = pool.shared_view(spe_ref)[start:end]
+    return start, fit_chunk(replace(static, table=table), pos, dif, spe, meas)
 
 
 def _digest(a) -> str:
     return "-" if a is None else hashlib.sha1(np.ascontiguousarray(a).tobytes()).hexdigest()
 
 
-def _worker_ready() -> None:
-    """A no-op task: one per worker makes the executor start them all (see :func:`_spawn_pool`)."""
-
-
-def _spawn_pool(workers: int, static: FitContext):
-    """A ``ProcessPoolExecutor`` of ``workers`` spawned processes, all started before this returns.
-
-    Not a ``multiprocessing.Pool``: a Pool replaces a worker killed from outside (the
-    kernel's out-of-memory killer, say) and waits forever for the task it held, while
-    the executor fails every pending task with ``BrokenProcessPool`` (:func:`_results`).
-
-    A spawn-context executor starts a worker inside a ``submit`` that finds none idle,
-    so one no-op task per worker is submitted here, inside the block where children
-    start single-threaded and without SIGINT (svbrdf_tool._pools).  Each worker's
-    initializer waits at a barrier until all have started, so none can become idle (and
-    spare a later submit its start) before the last one exists; later submits, made
-    beside other threads, then start nothing and change no environment variable.
-    """
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    context = mp.get_context("spawn")
-    started = context.Barrier(workers)
-    ex = ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=(static, started))
-    try:
-        with single_threaded_children(), sigint_blocked():
-            for _ in range(workers):
-                ex.submit(_worker_ready)
-    except BaseException:  # a failed start, or the Ctrl-C sigint_blocked held: end the workers started so far
-        _end_pool(ex)
-        raise
-    return ex
-
-
-def _end_pool(ex) -> None:
-    """End the executor ``ex`` now: workers killed (running tasks abandoned), then shut down.
-
-    Killing first makes the executor fail every pending task with ``BrokenProcessPool``,
-    so another thread waiting on the same pool gets an error, never a hang (cancelled
-    futures would leave its ``wait`` waiting).
-    """
-    procs = list((getattr(ex, "_processes", None) or {}).values())
-    for proc in procs:
-        if proc.is_alive():
-            proc.terminate()
-    for proc in procs:
-        proc.join(timeout=10)
-    ex.shutdown(wait=False)
-
-
-def _results(ex, tasks):
-    """``(start, part)`` of each task as the workers finish them; one :class:`SvbrdfError` if a worker died."""
-    from concurrent.futures import FIRST_COMPLETED, wait
-    from concurrent.futures.process import BrokenProcessPool
-
-    try:
-        futures = {ex.submit(_worker_run, t) for t in tasks}
-        while futures:
-            done, futures = wait(futures, return_when=FIRST_COMPLETED)
-            for f in done:
-                yield f.result()
-    except BrokenProcessPool:
-        raise SvbrdfError("a fitting worker process ended abruptly (killed by the system, e.g. for lack of memory, "
-                          "or ended with a failed or interrupted call sharing the pool); try fewer --workers or a "
-                          "smaller --chunk") from None
-    except RuntimeError as e:  # submit to a pool that another thread's failed call has just shut down
-        if "shutdown" not in str(e):
-            raise
-        raise SvbrdfError("the fitting pool was ended by a failed or interrupted call sharing it") from None
-
-def _pool_for(workers: int, ctx: FitContext):
-    """``(pool, shared)``: a process pool for ``ctx`` (its interpolation table travels with each task).
-
-    The shared pool is kept for later calls with the same rig, configuration,
-    patterns and LED colours (spawning costs ~1 s); :func:`shutdown_pool` ends it,
-    and it ends with this process.  A call from another thread while the shared
-    pool is busy with other settings gets a private pool (``shared`` False), which
-    the caller ends.
-    """
-    global _POOL, _POOL_KEY, _POOL_USERS
-
-    key = (workers, _rig_key(ctx.rig), ctx.config, _digest(ctx.patterns), _digest(ctx.led_intensity_rgb))
-    static = replace(ctx, table=None)
-    with _POOL_LOCK:
-        if _POOL is not None and _POOL_KEY == key:
-            _POOL_USERS += 1
-            return _POOL, True
-        if _POOL is not None and _POOL_USERS > 0:
-            return _spawn_pool(workers, static), False
-        if _POOL is not None:
-            _end_pool(_POOL)
-        _POOL, _POOL_KEY, _POOL_USERS = _spawn_pool(workers, static), key, 1
-        return _POOL, True
-
-
-def _release_pool(pool, shared: bool, failed: bool) -> None:
-    global _POOL_USERS
-    if not shared:
-        _end_pool(pool)
-        return
-    with _POOL_LOCK:
-        _POOL_USERS -= 1
-    if failed:
-        shutdown_pool()  # a failed or interrupted call leaves no busy workers behind
-
-
-def shutdown_pool() -> None:
-    """End the worker processes kept by ``fit_lumitexels(..., workers > 1)`` and free their shared memory."""
-    global _POOL, _POOL_KEY, _POOL_USERS
-    with _POOL_LOCK:
-        if _POOL is not None:
-            _end_pool(_POOL)
-        _POOL, _POOL_KEY, _POOL_USERS = None, None, 0
-    _free_blocks(keep=0)
-
-
-# The specular lumitexels reach the workers through a shared-memory block.  A block is kept for the next call
-# (a pipeline fits chunk after chunk): a fresh 400 MB block costs ~0.25 s of page faults here, a reused one 0.04 s.
-_SHM_LOCK = threading.Lock()
-_SHM_FREE: list = []
-_SHM_KEEP = 1  # blocks kept between calls
-_WORKER_ATTACHED = 2  # blocks a worker keeps mapped (calls from two threads may alternate two)
-
-
-def _take_block(nbytes: int):
-    """A shared-memory block of at least ``nbytes``: a kept one when one is large enough, else a new one."""
-    from multiprocessing import shared_memory
-
-    with _SHM_LOCK:
-        fits = [i for i, b in enumerate(_SHM_FREE) if b.size >= nbytes]
-        if fits:
-            return _SHM_FREE.pop(min(fits, key=lambda i: _SHM_FREE[i].size))
-    return shared_memory.SharedMemory(create=True, size=max(int(nbytes), 1))
-
-
-def _give_block(block) -> None:
-    """Keep ``block`` for a later call (the smallest are let go beyond ``_SHM_KEEP``)."""
-    with _SHM_LOCK:
-        _SHM_FREE.append(block)
-    _free_blocks(keep=_SHM_KEEP)
-
-
-def _free_blocks(keep: int) -> None:
-    with _SHM_LOCK:
-        _SHM_FREE.sort(key=lambda b: b.size)
-        drop = _SHM_FREE[: max(len(_SHM_FREE) - keep, 0)]
-        del _SHM_FREE[: len(drop)]
-    for block in drop:
-        block.close()
-        block.unlink()
-
-
-atexit.register(shutdown_pool)
+def _pool_key(workers: int, ctx: FitContext) -> tuple:
+    """What a kept pool must share with a call to serve it: its workers hold the context without the table."""
+    return (workers, rig_key(ctx.rig), ctx.config, _digest(ctx.patterns), _digest(ctx.led_intensity_rgb))
 
 
 def _check_inputs(rig, positions_mm, diffuse, specular, measurements_rgb, patterns):
@@ -830,23 +693,20 @@ def fit_lumitexels(
                 meas = None if measurements_rgb is None else measurements_rgb[s:e]
                 store(s, fit_chunk(ctx, positions_mm[s:e], diffuse[s:e], specular[s:e], meas))
     else:
-        pool, shared = _pool_for(int(workers), ctx)
-        # the specular lumitexels (most of the data) go through shared memory, not pickles
-        spe = np.asarray(specular, np.float32)
-        shm = _take_block(spe.nbytes)
+        workers_pool, shared = pool.acquire(_pool_key(int(workers), ctx), int(workers), replace(ctx, table=None))
+        block = pool.take_block(specular.size * np.dtype(np.float32).itemsize)
         failed = True
         try:
-            np.ndarray(spe.shape, np.float32, buffer=shm.buf)[...] = spe
-            ref = (shm.name, 0, spe.shape, np.float32)
+            ref = pool.block_ref(block, np.asarray(specular, np.float32))
             tasks = (
                 (s, e, ctx.table, positions_mm[s:e], diffuse[s:e], ref, None if measurements_rgb is None else measurements_rgb[s:e])
                 for s, e in chunks
             )
-            for start, part in _results(pool, tasks):
+            for start, part in workers_pool.results(_fit_task, tasks):
                 store(start, part)
             failed = False
         finally:
-            _release_pool(pool, shared, failed)
-            _give_block(shm)
+            pool.release(workers_pool, shared, failed)
+            pool.give_block(block)
     out = {k: (v.astype(np.float32) if k in _FLOAT_FIELDS else v) for k, v in res.items()}
     return FitResult(**out)

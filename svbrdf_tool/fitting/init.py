@@ -31,8 +31,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_S_MAX, fresnel_schlick, half_vector, smith_g1
-from .forward import orthonormal_frame, to_local
+from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_S_MAX, frame_matrix, fresnel_schlick, half_vector, smith_g1
+from ..physics.kernels import to_local
 
 # Kang et al.'s starting roughness, the geometric middle of the range
 ALPHA_START = float(np.sqrt(ALPHA_MIN * ALPHA_MAX))
@@ -108,7 +108,7 @@ def closed_form_lobe(wi, g, wo, y, valid, frame0, ax0, ay0, passes: int = 2, max
         ax_new = np.sqrt(c_safe / np.where(good, lam[:, 1], 1.0))
         ay_new = np.sqrt(c_safe / np.where(good, lam[:, 2], 1.0))
         t = vec_w[:, :, 1]
-        new_frame = orthonormal_frame(n, t)
+        new_frame = frame_matrix(n, t)
         cos_o = np.sum(n * wo, -1)
         good &= cos_o > 0
         rs = 4.0 * cos_o * np.pi * ax_new * ay_new / c_safe**2

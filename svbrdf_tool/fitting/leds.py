@@ -3,8 +3,8 @@
 Per texel, from the specular lumitexel ``y`` (N, L) and ``v = y / max(y)``:
 
 - the *core*: the brightest LED and its nearest neighbours on the device (by
-  3D distance between LEDs, precomputed once per rig), ordered by distance:
-  dense samples around the peak, whatever the lobe's width;
+  3D distance between LEDs, the device's tables: :mod:`svbrdf_tool.device.leds`),
+  ordered by distance: dense samples around the peak, whatever the lobe's width;
 - the *spread*: a random subsample of the other *candidate* LEDs with ``v > tau``
   (the lobe's shoulder and tails), LED ``l`` drawn with probability proportional to
   ``sqrt(v_l) - v_l``, about ``k_spread`` of them.  For a GGX lobe
@@ -19,8 +19,9 @@ Per texel, from the specular lumitexel ``y`` (N, L) and ``v = y / max(y)``:
 With ``restrict`` (``FitConfig(candidates="coarse-window")``, what the pipeline
 uses with its sparse inference) the spread is drawn only from a fixed *coarse*
 subset of the device (``L / 16`` LEDs, a farthest-point sample: one every ~37 mm
-on lightstage-12288) and every LED within :data:`WINDOW_SPACINGS` coarse spacings
-of the peak (74 mm there): dense where the lobe is, sparse in its tails.  A coarse
+on lightstage-12288) and every LED within
+:data:`~svbrdf_tool.device.leds.WINDOW_SPACINGS` coarse spacings of the peak (74 mm
+there): dense where the lobe is, sparse in its tails.  A coarse
 LED outside the window stands for the ``L / C`` LEDs around it, so its score is
 multiplied by ``L / C``: the picks then spread over the lobe as they would over
 all LEDs (without that factor the fit leaned on the window and the normals of
@@ -36,110 +37,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..physics.lumitexel import Rig
+from ..device.leds import LedTables
 
-PRIORITY_SEED = 20240611  # fixed LED priorities: the selection is reproducible
 SELECT_BLOCK_VALUES = 1 << 18
 """Values of ``y`` per block of rows in :func:`select_leds` (1 MB of float32 per temporary; measured fastest of 16 k - 8 M)."""
-COARSE_FRACTION = 16
-"""The coarse subset holds ``L // COARSE_FRACTION`` LEDs (at least one)."""
-WINDOW_SPACINGS = 2.0
-"""Radius of the dense candidate window around the peak, in mean coarse-LED spacings."""
-
-
-def farthest_point_subset(positions: np.ndarray, n: int) -> np.ndarray:
-    """``n`` indices of a farthest-point sample of ``positions`` (L, 3), deterministic (starts at index 0), sorted."""
-    p = np.asarray(positions, np.float64)
-    L = p.shape[0]
-    n = int(min(max(n, 1), L))
-    chosen = np.empty(n, np.int64)
-    chosen[0] = 0
-    d2 = np.sum((p - p[0]) ** 2, axis=1)
-    for i in range(1, n):
-        j = int(np.argmax(d2))
-        chosen[i] = j
-        np.minimum(d2, np.sum((p - p[j]) ** 2, axis=1), out=d2)
-    return np.sort(chosen)
-
-
-@dataclass(frozen=True)
-class Windows:
-    """For each LED, the LEDs within ``radius_mm`` of it (itself included), as CSR lists in ascending order."""
-
-    ptr: np.ndarray
-    idx: np.ndarray
-    radius_mm: float
-
-    @classmethod
-    def build(cls, tree, positions: np.ndarray, radius_mm: float) -> "Windows":
-        lists = tree.query_ball_point(positions, radius_mm, return_sorted=True)  # ascending LEDs per list
-        lengths = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-        ptr = np.zeros(len(lists) + 1, np.int64)
-        np.cumsum(lengths, out=ptr[1:])
-        idx = np.fromiter((i for x in lists for i in x), np.int32, int(ptr[-1]))
-        return cls(ptr=ptr, idx=idx, radius_mm=float(radius_mm))
-
-    def gather(self, leds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(row, led)`` pairs: every LED of the windows of ``leds`` (M,), ``row`` the position in ``leds``."""
-        leds = np.asarray(leds, np.int64)
-        start, stop = self.ptr[leds], self.ptr[leds + 1]
-        lengths = stop - start
-        row = np.repeat(np.arange(leds.size), lengths)
-        offset = np.arange(row.size) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-        return row, self.idx[np.repeat(start, lengths) + offset]
-
-
-@dataclass(frozen=True)
-class LedTables:
-    """Per-rig tables of the selection.
-
-    Attributes
-    ----------
-    neighbours : (L, k) int32, for each LED the k nearest LEDs (itself first), by distance in mm
-    priority : (L,) float64 in [0, 1), the spread priorities
-    coarse : (C,) int64 sorted, the coarse candidate subset (farthest-point sample)
-    coarse_spacing_mm : mean distance of a coarse LED to its nearest coarse neighbour
-    window : :class:`Windows` of radius ``WINDOW_SPACINGS * coarse_spacing_mm``, the dense candidates
-    """
-
-    neighbours: np.ndarray
-    priority: np.ndarray
-    coarse: np.ndarray
-    coarse_spacing_mm: float
-    window: Windows
-
-    @property
-    def n_leds(self) -> int:
-        return int(self.neighbours.shape[0])
-
-    @classmethod
-    def build(cls, rig: Rig, k: int) -> "LedTables":
-        from scipy.spatial import cKDTree
-
-        pos = np.asarray(rig.led_positions_mm, np.float64)
-        L = pos.shape[0]
-        k = min(int(k), L)
-        tree = cKDTree(pos)
-        _, nb = tree.query(pos, k=k)
-        nb = np.asarray(nb, np.int32).reshape(L, k)
-        priority = np.random.default_rng(PRIORITY_SEED).random(L)
-        coarse = farthest_point_subset(pos, max(1, L // COARSE_FRACTION))
-        spacing = float(np.mean(cKDTree(pos[coarse]).query(pos[coarse], k=2)[0][:, 1])) if coarse.size > 1 else 0.0
-        window = Windows.build(tree, pos, WINDOW_SPACINGS * spacing)
-        return cls(neighbours=nb, priority=priority, coarse=coarse, coarse_spacing_mm=spacing, window=window)
-
-    def window_mask(self, peak: np.ndarray) -> np.ndarray:
-        """(N, L) bool: the LEDs within the window of each texel's brightest LED ``peak`` (N,)."""
-        mask = np.zeros((peak.size, self.n_leds), bool)
-        row, led = self.window.gather(peak)
-        mask[row, led] = True
-        return mask
-
-    def candidates(self, peak: np.ndarray) -> np.ndarray:
-        """(N, L) bool: the spread's candidate LEDs of texels whose brightest LED is ``peak`` (N,)."""
-        cand = self.window_mask(peak)
-        cand[:, self.coarse] = True
-        return cand
 
 
 @dataclass

@@ -20,7 +20,7 @@ tails (where a network's output is least reliable, and where the relative noise
 of a real measurement grows) from dominating.  An optional Gaussian prior on the
 normal (two residuals, from the diffuse fit) is added by the driver.
 
-Jacobian: analytic (:func:`~svbrdf_tool.fitting.forward.dlog_specular`), five
+Jacobian: analytic (:func:`~svbrdf_tool.fitting.derivatives.dlog_specular`), five
 derivatives per LED plus ``d/d log rho_s = m / (m + eps)``.  Damping per texel
 (Marquardt's ``lambda diag(J^T J)``), raised by 10 on a rejected step and
 lowered by 3 on an accepted one; converged texels leave the active set.  Per-LED
@@ -34,8 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_S_MAX
-from .forward import DTYPE, dlog_specular, rotation_about_local_axes, specular_local, to_local
+from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_S_MAX, frame_matrix
+from ..physics.kernels import DTYPE, specular_local, to_local
+from .derivatives import dlog_specular, rotation_about_local_axes
 
 LOG_ALPHA_MIN, LOG_ALPHA_MAX = float(np.log(ALPHA_MIN)), float(np.log(ALPHA_MAX))
 LOG_RHO_S_MAX = float(np.log(RHO_S_MAX))
@@ -156,14 +157,6 @@ def _step(state: LobeState, delta):
     )
 
 
-def _reorthonormalise(frame):
-    """Re-orthonormalise frames (columns t, b, n) after many products of rotations."""
-    n = frame[:, :, 2] / np.linalg.norm(frame[:, :, 2], axis=-1, keepdims=True)
-    t = frame[:, :, 0] - np.sum(frame[:, :, 0] * n, -1, keepdims=True) * n
-    t /= np.linalg.norm(t, axis=-1, keepdims=True)
-    return np.stack([t, np.cross(n, t), n], -1)
-
-
 @dataclass
 class LMReport:
     """Per texel: final ``cost`` (sum of squared residuals), ``data_cost`` (the same without the
@@ -232,7 +225,7 @@ def _lm_block(data: LobeData, state: LobeState, max_iter, lam0, ftol, settle):
             J[:, sel] = _jacobian(d.take(where), trial.take(where), tuple(p[where] for p in pieces_new))
             r_act[sel] = r_new[where]
         active = active[keep]
-    state.frame = _reorthonormalise(state.frame)
+    state.frame = frame_matrix(state.frame[:, :, 2], state.frame[:, :, 0])  # orthonormal again after many rotations
     return state, cost, data_cost, iters, converged | (last_gain <= settle)
 
 

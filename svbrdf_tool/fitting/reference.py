@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import minimize
 
 from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_D_MAX, RHO_S_MAX, half_vector, lumitexel_basis, view_direction
 from ..physics.lumitexel import Rig
@@ -130,8 +131,6 @@ def fit_reference_texel(
     seed: int = 0,
 ) -> ReferenceFit:
     """Fit one texel (``diffuse`` (G,), ``specular`` (L,)) the reference way; see the module docstring."""
-    from scipy.optimize import minimize
-
     t0 = time.perf_counter()
     obj = _Objective(rig, layout, position_mm, diffuse, specular, eps_rel)
     rng = np.random.default_rng(seed)

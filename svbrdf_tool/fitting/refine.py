@@ -37,8 +37,8 @@ one, at the lumitexel fit's parameters ``theta_0``, and returns ``a_0 = A(theta_
   (:class:`PatternGroupTable`, as :class:`.diffuse.GroupBasisTable`).
 - ``Bhat(theta)``: the specular term on the ``k_leds`` LEDs nearest the lobe's peak at
   ``theta_0`` (the brightest LED of the device's coarse subset, then its nearest
-  neighbours), with the shared GGX (:func:`.forward.specular_local`) and its analytic
-  derivatives (:func:`.forward.dlog_specular`).  The LEDs outside that set keep their
+  neighbours), with the shared GGX (:func:`svbrdf_tool.physics.kernels.specular_local`) and its analytic
+  derivatives (:func:`.derivatives.dlog_specular`).  The LEDs outside that set keep their
   ``theta_0`` contribution.
 
 At ``theta_0`` the model equals the all-LED physics; away from it the error is that of
@@ -76,14 +76,16 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from ..physics import ALPHA_MAX, ALPHA_MIN, light_geometry
+from ..device.leds import farthest_point_subset
+from ..physics import ALPHA_MAX, ALPHA_MIN, light_geometry, shading_frame
+from ..physics.kernels import led_geometry, specular_local, to_local
 from ..physics.lumitexel import Rig
+from ..physics.patterned import pattern_basis
 from .albedo import box_lsq_2
-from .diffuse import GroupLayout, _catmull_rom, covered, lattice
-from .forward import (dlog_specular, gathered_light_geometry, rotation_about_local_axes, specular_local,
-                      to_local)
-from .patterned import pattern_basis
+from .derivatives import dlog_specular, rotation_about_local_axes
+from .diffuse import GroupLayout, catmull_rom, covered, lattice, reuse_nodes
 
 LOG_ALPHA_MIN, LOG_ALPHA_MAX = float(np.log(ALPHA_MIN)), float(np.log(ALPHA_MAX))
 
@@ -166,15 +168,9 @@ class PatternGroupTable:
         G, J = layout.size.size, W.shape[1]
         C = G * J * 3
         values = np.zeros((n[1], n[0], C), np.float32)
-        todo = np.ones((n[1], n[0]), bool)
-        if previous is not None and previous.spacing == h and previous.z_mm == float(z_mm) and previous.n_cols == J:
-            p0 = np.rint(np.array([previous.x0, previous.y0]) / h).astype(int)
-            pn = np.array(previous.values.shape[1::-1])
-            a, b = np.maximum(lo_i, p0), np.minimum(lo_i + n, p0 + pn)
-            if np.all(b > a):
-                dst = (slice(a[1] - lo_i[1], b[1] - lo_i[1]), slice(a[0] - lo_i[0], b[0] - lo_i[0]))
-                values[dst] = previous.values[a[1] - p0[1]:b[1] - p0[1], a[0] - p0[0]:b[0] - p0[0]]
-                todo[dst] = False
+        same_lattice = (previous is not None and previous.spacing == h and previous.z_mm == float(z_mm)
+                        and previous.n_cols == J)
+        todo = reuse_nodes(values, lo_i, previous if same_lattice else None)
         real = ~layout.pad  # (G, S)
         Wg = np.where(real[..., None], W[layout.order], 0.0).transpose(0, 2, 1)  # (G, J, S)
         jj, ii = np.nonzero(todo)
@@ -202,7 +198,7 @@ class PatternGroupTable:
         fx, fy = (p[:, 0] - self.x0) / self.spacing, (p[:, 1] - self.y0) / self.spacing
         ix = np.clip(np.floor(fx).astype(int), 1, nx - 3)
         iy = np.clip(np.floor(fy).astype(int), 1, ny - 3)
-        w = (_catmull_rom(fy - iy)[:, :, None] * _catmull_rom(fx - ix)[:, None, :]).reshape(-1, 16).astype(np.float32)
+        w = (catmull_rom(fy - iy)[:, :, None] * catmull_rom(fx - ix)[:, None, :]).reshape(-1, 16).astype(np.float32)
         cell = iy * nx + ix
         off = np.arange(-1, 3)
         n32 = np.asarray(normal, np.float32)
@@ -310,10 +306,6 @@ class FarField:
 
     @classmethod
     def build(cls, rig: Rig, weights, fraction: int) -> "FarField":
-        from scipy.spatial import cKDTree
-
-        from .leds import farthest_point_subset
-
         pos = np.asarray(rig.led_positions_mm, np.float64)
         far = np.asarray(farthest_point_subset(pos, max(1, pos.shape[0] // int(fraction))), np.int64)
         cells = cKDTree(pos[far]).query(pos)[1]
@@ -333,7 +325,7 @@ def lobe_set(rig: Rig, coarse: np.ndarray, neighbours: np.ndarray, far: FarField
     """
     N = positions_mm.shape[0]
     idx = np.ascontiguousarray(np.broadcast_to(coarse[None, :], (N, coarse.size)))
-    wi, g = gathered_light_geometry(rig, positions_mm, idx)
+    wi, g = led_geometry(rig, positions_mm, idx)
     s = specular_local(to_local(frame, wi), wo_loc, g, ax, ay)
     core = neighbours[coarse[np.argmax(s, axis=1)]]  # (N, k)
     F = far.leds.size
@@ -342,7 +334,7 @@ def lobe_set(rig: Rig, coarse: np.ndarray, neighbours: np.ndarray, far: FarField
     leds = np.concatenate([core, np.broadcast_to(far.leds[None, :], (N, F))], 1)
     Wc = np.asarray(weights, np.float32)[core]  # (N, k, J)
     Wf = np.where(touched[..., None], np.float32(0), far.weights[None])  # (N, F, J)
-    wi, g = gathered_light_geometry(rig, positions_mm, np.ascontiguousarray(leds))
+    wi, g = led_geometry(rig, positions_mm, np.ascontiguousarray(leds))
     return _Lobe(wi, g, np.concatenate([Wc, Wf], 1))
 
 
@@ -543,8 +535,9 @@ def refine_texels(cfg: RefineConfig, rig: Rig, rig_key: str, layout: GroupLayout
     bad = np.flatnonzero(r["residual_after"] > cfg.restart_residual) if cfg.restart_candidates else np.zeros(0, int)
     if bad.size:
         n_c, gain = restart_normals(cfg, rig, far, pos[bad], wo[bad], meas[bad], r["normal"][bad], r["tangent"][bad],
-                                    r["ax"][bad], r["ay"][bad], hi, _per_texel_D(rig, rig_key, layout, weights, pos[bad],
-                                                                                  r["normal"][bad], cfg))
+                                    r["ax"][bad], r["ay"][bad], hi,
+                                    diffuse_jacobian(rig, rig_key, layout, weights, pos[bad], r["normal"][bad],
+                                                     cfg.table_spacing_mm))
         go = bad[gain]
         if go.size:
             frame = _rotate_normal_to(np.stack([r["tangent"][go], np.cross(r["normal"][go], r["tangent"][go]),
@@ -561,10 +554,6 @@ def refine_texels(cfg: RefineConfig, rig: Rig, rig_key: str, layout: GroupLayout
             r["refined"][idx] = True
             r["restarted"][idx] = True
     return r
-
-
-def _per_texel_D(rig, rig_key, layout, weights, pos, normal, cfg):
-    return diffuse_jacobian(rig, rig_key, layout, weights, pos, normal, cfg.table_spacing_mm)
 
 
 def candidate_normals(n: int, max_tilt_deg: float) -> np.ndarray:
@@ -589,7 +578,7 @@ def restart_normals(cfg: RefineConfig, rig: Rig, far: "FarField", pos, wo, meas,
     scale = np.max(np.abs(meas_t), axis=-1, keepdims=True)
     s = cfg.sigma_rel * np.abs(meas_t) + cfg.floor * scale
     w = np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0) ** 2, 0.0)
-    wi, g = gathered_light_geometry(rig, pos, np.ascontiguousarray(np.broadcast_to(far.leds[None], (N, far.leds.size))))
+    wi, g = led_geometry(rig, pos, np.ascontiguousarray(np.broadcast_to(far.leds[None], (N, far.leds.size))))
     cands = np.concatenate([normal[:, None, :], np.broadcast_to(candidate_normals(cfg.restart_candidates, 45.0)[None],
                                                                 (N, cfg.restart_candidates, 3))], 1)
     frame0 = np.stack([tangent, np.cross(normal, tangent), normal], -1)
@@ -664,9 +653,7 @@ def _refine_once(cfg: RefineConfig, rig: Rig, rig_key: str, layout: GroupLayout,
     rd = np.where(keep[:, None], start["rho_d"], cur["rho_d"])
     rs = np.where(keep[:, None], start["rho_s"], cur["rho_s"])
     res_after = np.where(keep, res_before, res_refined)
-    n = frame[:, :, 2] / np.linalg.norm(frame[:, :, 2], axis=1, keepdims=True)
-    t = frame[:, :, 0] - np.sum(frame[:, :, 0] * n, 1, keepdims=True) * n
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    t, _, n = shading_frame(frame[:, :, 2], frame[:, :, 0])
     return {"normal": n, "tangent": t, "ax": np.exp(la), "ay": np.exp(lb), "rho_d": rd, "rho_s": rs,
             "residual_before": res_before, "residual_after": res_after, "refined": ~keep,
             "ps_used": ps_used & ~keep}

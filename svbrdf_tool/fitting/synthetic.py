@@ -1,49 +1,17 @@
 """Synthetic lumitexels with known parameters, rendered by the shared physics: for checking a fit.
 
 Used by the fitting tests and ``benchmarks/bench_fitting.py``; also useful to
-check :func:`~svbrdf_tool.fitting.fit_lumitexels` on another device.  Render with
-a float64 rig (``Rig.from_device(device, dtype=np.float64)``).
-
-Parameter distribution (docs/design.md section 3 ranges, as the training data of Kang et
-al.): alphas log-uniform in [0.006, 0.503], a pair redrawn while both exceed 0.35;
-rho_d uniform in [0, 1]; rho_s uniform in [0, 10]; normals uniform over the cap
-within ``max_tilt_deg`` of +z; tangents uniform in the tangent plane; positions
-uniform over the 200 x 200 mm sample (z = 0).
+check :func:`~svbrdf_tool.fitting.fit_lumitexels` on another device.  The
+parameters come from :func:`svbrdf_tool.physics.sampling.random_materials` (its
+docstring has the distribution); render them with a float64 rig
+(``Rig.from_device(device, dtype=np.float64)``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from svbrdf_tool.physics import ALPHA_MAX, ALPHA_MIN, lumitexel_basis, lumitexels
-
-
-def random_texels(n: int, seed: int, max_tilt_deg: float = 40.0) -> dict:
-    """Random ground-truth parameters: pos (n, 3) mm, normal, tangent (n, 3), ax, ay, rho_d, rho_s (n,)."""
-    rng = np.random.default_rng(seed)
-    pos = np.c_[rng.uniform(-100, 100, (n, 2)), np.zeros(n)]
-    cos_t = rng.uniform(np.cos(np.radians(max_tilt_deg)), 1.0, n)
-    th, ph = np.arccos(cos_t), rng.uniform(0, 2 * np.pi, n)
-    normal = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1)
-    tr = rng.normal(size=(n, 3))
-    tangent = tr - np.sum(tr * normal, -1, keepdims=True) * normal
-    tangent /= np.linalg.norm(tangent, axis=-1, keepdims=True)
-    lo, hi = np.log(ALPHA_MIN), np.log(ALPHA_MAX)
-    ax, ay = np.exp(rng.uniform(lo, hi, n)), np.exp(rng.uniform(lo, hi, n))
-    for _ in range(100):
-        redo = (ax > 0.35) & (ay > 0.35)
-        if not redo.any():
-            break
-        ax[redo], ay[redo] = np.exp(rng.uniform(lo, hi, redo.sum())), np.exp(rng.uniform(lo, hi, redo.sum()))
-    return dict(
-        pos=pos,
-        normal=normal,
-        tangent=tangent,
-        ax=ax,
-        ay=ay,
-        rho_d=rng.uniform(0, 1, n),
-        rho_s=rng.uniform(0, 10, n),
-    )
+from ..physics import lumitexel_basis, lumitexels
 
 
 def render(rig, p: dict, noise: float = 0.0, seed: int = 1):

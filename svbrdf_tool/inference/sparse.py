@@ -3,7 +3,8 @@
 The latent transform's last layer (one output per LED) is ~93 % of the network's
 cost at 12,288 LEDs, and the graph's optional ``specular_leds`` input evaluates
 only the listed columns (docs/model-contract.md).  The fit reads, per texel, only
-LEDs it can name from the texel's brightest LED (:mod:`svbrdf_tool.fitting.leds`):
+LEDs it can name from the texel's brightest LED (:mod:`svbrdf_tool.fitting.leds`, on the
+device's tables of :mod:`svbrdf_tool.device.leds`):
 the peak's 48 nearest, and lobe LEDs among a fixed coarse subset (one LED every
 ~37 mm on lightstage-12288) and a dense window around the peak (74 mm).  So, per
 *block* of texels (:data:`BLOCK` rows, aligned like the fit's chunks):
@@ -30,11 +31,13 @@ docs/performance.md.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from ..fitting.leds import LedTables, Windows
+from ..device.leds import LedTables, Windows, led_tables
 
 BLOCK = 256
 """Texels per block (one LED set each); equal to ``reconstruct.CHUNK_QUANTUM``."""
@@ -50,7 +53,8 @@ tests exercise it.)"""
 
 @dataclass(frozen=True)
 class SparsePlan:
-    """Per-rig tables of the sparse evaluation: the fit's :class:`LedTables` and the probes' wider windows."""
+    """Per-rig tables of the sparse evaluation: the fit's :class:`~svbrdf_tool.device.leds.LedTables` and the
+    probes' wider windows."""
 
     tables: LedTables
     probe_window: Windows
@@ -65,8 +69,6 @@ class SparsePlan:
 
     @classmethod
     def build(cls, tables: LedTables, led_positions_mm: np.ndarray) -> "SparsePlan":
-        from scipy.spatial import cKDTree
-
         pos = np.asarray(led_positions_mm, np.float64)
         radius = tables.window.radius_mm + MARGIN_SPACINGS * tables.coarse_spacing_mm
         return cls(tables=tables, probe_window=Windows.build(cKDTree(pos), pos, radius))
@@ -98,16 +100,16 @@ _PLANS: dict = {}
 
 
 def plan_for(rig) -> SparsePlan:
-    """The :class:`SparsePlan` of ``rig`` (cached per LED layout; building takes ~1 s at 12,288 LEDs)."""
-    import hashlib
+    """The :class:`SparsePlan` of ``rig`` (cached per LED layout; building takes ~1 s at 12,288 LEDs).
 
-    from ..fitting.fit import led_tables
-
+    Its tables are the device's with :data:`~svbrdf_tool.device.leds.CORE_NEIGHBOURS` neighbours
+    per LED, the ones the fit reads by default (``FitConfig.k_core_fine``).
+    """
     pos = np.ascontiguousarray(rig.led_positions_mm, np.float64)
     key = hashlib.sha1(pos.tobytes()).hexdigest()
     plan = _PLANS.get(key)
     if plan is None:
-        plan = SparsePlan.build(led_tables(rig), pos)
+        plan = SparsePlan.build(led_tables(rig.led_positions_mm), pos)
         if len(_PLANS) >= 4:
             _PLANS.pop(next(iter(_PLANS)))
         _PLANS[key] = plan

@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 
 from ._xp import namespace
+from .frames import EPS, dot, normalize, shading_frame
 from .ggx import ggx_specular_cos
 
 MM_PER_M = 1000.0
-_EPS = 1e-12
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,7 @@ class Rig:
 
     def to_torch(self, device="cpu", dtype=None) -> "Rig":
         """The same rig as torch tensors (training)."""
-        import torch
+        import torch  # training only: torch stays optional for the numpy runtime
 
         dtype = dtype or torch.float32
         conv = lambda a: None if a is None else torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
@@ -82,31 +82,6 @@ class Rig:
         return int(self.group_matrix.shape[1])
 
 
-def _dot(a, b):
-    xp = namespace(a, b)
-    return xp.sum(a * b, -1)
-
-
-def _normalize(v):
-    xp = namespace(v)
-    return v / xp.clamp_min(xp.sqrt(_dot(v, v)), _EPS)[..., None]
-
-
-def cross(a, b):
-    """Cross product along the last axis (numpy or torch)."""
-    xp = namespace(a, b)
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return xp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], -1)
-
-
-def shading_frame(normal, tangent):
-    """Orthonormal ``(t, b, n)`` from a normal and a tangent guess (Gram-Schmidt), ``b = n x t``."""
-    n = _normalize(normal)
-    t = _normalize(tangent - _dot(tangent, n)[..., None] * n)
-    return t, cross(n, t), n
-
-
 def light_geometry(rig: Rig, positions_mm):
     """Per (texel, LED): ``wi`` (N, L, 3) world, and ``I Psi (n_l . -wi)+ / r^2`` (N, L) in 1/m^2.
 
@@ -114,9 +89,9 @@ def light_geometry(rig: Rig, positions_mm):
     """
     xp = namespace(positions_mm)
     d = rig.led_positions_mm[None, :, :] - positions_mm[:, None, :]
-    r2_mm = xp.clamp_min(_dot(d, d), _EPS)
+    r2_mm = xp.clamp_min(dot(d, d), EPS)
     wi = d / xp.sqrt(r2_mm)[..., None]
-    cos_led = xp.pos(-_dot(wi, rig.led_normals[None, :, :]))
+    cos_led = xp.pos(-dot(wi, rig.led_normals[None, :, :]))
     g = rig.led_intensity[None, :] * cos_led / (r2_mm / (MM_PER_M * MM_PER_M))
     if rig.angular_cos is not None:
         g = g * xp.interp(cos_led, rig.angular_cos, rig.angular_value)
@@ -125,7 +100,7 @@ def light_geometry(rig: Rig, positions_mm):
 
 def view_direction(rig: Rig, positions_mm):
     """Unit ``wo`` (N, 3) from the surface points towards the camera centre."""
-    return _normalize(rig.camera_centre_mm[None, :] - positions_mm)
+    return normalize(rig.camera_centre_mm[None, :] - positions_mm)
 
 
 def lumitexel_basis(rig: Rig, positions_mm, normal, tangent, ax, ay):
@@ -144,8 +119,8 @@ def lumitexel_basis(rig: Rig, positions_mm, normal, tangent, ax, ay):
     t, b, n = shading_frame(normal, tangent)
     wi, g = light_geometry(rig, positions_mm)
     wo = view_direction(rig, positions_mm)
-    wi_loc = xp.stack([_dot(wi, t[:, None]), _dot(wi, b[:, None]), _dot(wi, n[:, None])], -1)
-    wo_loc = xp.stack([_dot(wo, t), _dot(wo, b), _dot(wo, n)], -1)[:, None, :]
+    wi_loc = xp.stack([dot(wi, t[:, None]), dot(wi, b[:, None]), dot(wi, n[:, None])], -1)
+    wo_loc = xp.stack([dot(wo, t), dot(wo, b), dot(wo, n)], -1)[:, None, :]
     cos_i = wi_loc[..., 2]
     visible = wo_loc[..., 2] > 0  # (N, 1)
     diffuse = g * xp.pos(cos_i) / xp.pi

@@ -38,12 +38,13 @@ Unknown names raise :class:`~svbrdf_tool.errors.InputError` listing the valid on
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import InputError
-from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_D_MAX, RHO_S_MAX
+from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_D_MAX, RHO_S_MAX, orthogonal_tangent
 from ..svbrdf import SVBRDF
 from .noise import ValueNoise, Worley, fbm, noise_key, smoothstep
 
@@ -398,18 +399,10 @@ def resolve_material_name(name: str) -> str:
     key = str(name).strip().lower()
     key = ALIASES.get(key, key)
     if key not in MATERIALS:
-        import difflib
-
         close = difflib.get_close_matches(key, list(MATERIALS) + list(ALIASES), n=1)
         hint = f" (did you mean '{ALIASES.get(close[0], close[0])}'?)" if close else ""
         raise InputError(f"unknown material '{name}'{hint}; valid materials: {', '.join(material_names())}")
     return key
-
-
-def orthonormal_tangent(normal: np.ndarray, tangent: np.ndarray) -> np.ndarray:
-    """``tangent`` made orthogonal to ``normal`` and unit length (Gram-Schmidt), (..., 3) float32."""
-    t = tangent - np.sum(tangent * normal, -1, keepdims=True) * normal
-    return (t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), 1e-12)).astype(np.float32)
 
 
 def procedural_material(name: str, resolution: int = 1024, seed: int = 0, sample_size_mm=(200.0, 200.0)) -> SVBRDF:
@@ -438,7 +431,7 @@ def procedural_material(name: str, resolution: int = 1024, seed: int = 0, sample
     texel = max(float(sample_size_mm[0]), float(sample_size_mm[1])) / resolution
     p = MATERIALS[key](Surface(X=X, Y=Y, texel_mm=texel, seed=int(seed), name=key))
     normal = p["normal"].astype(np.float32)
-    tangent = orthonormal_tangent(normal, np.asarray(p["tangent"], np.float32))
+    tangent = orthogonal_tangent(np.asarray(p["tangent"], np.float32), normal).astype(np.float32)
     rough = np.stack([np.broadcast_to(p["ax"], X.shape), np.broadcast_to(p["ay"], X.shape)], -1)
     return SVBRDF(
         diffuse_albedo=np.clip(p["rho_d"], 0.0, RHO_D_MAX).astype(np.float32),

@@ -8,7 +8,7 @@ bilinearly at the hit (texel centres of docs/design.md section 2:
 ``x = -W/2 + (j + 0.5) W/R``, ``y = H/2 - (i + 0.5) H/R``), and the unit
 diffuse and specular lumitexels at the hit, seen from the camera centre (the
 values of the shared :func:`svbrdf_tool.physics.lumitexel_basis`), are summed
-against the pattern weights by :func:`svbrdf_tool.fitting.patterned.pattern_basis`
+against the pattern weights by :func:`svbrdf_tool.physics.patterned.pattern_basis`
 (float32 per LED, without forming the lumitexels).  Per pattern ``k`` and
 colour channel ``c``::
 
@@ -31,6 +31,7 @@ chunks in parallel.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, replace
@@ -40,8 +41,8 @@ import numpy as np
 from .._pools import blas_single_threaded, sigint_blocked, single_threaded_children, worker_signals
 from ..device import Device
 from ..errors import MismatchError
-from ..fitting.patterned import pattern_basis
 from ..physics import Rig, shading_frame
+from ..physics.patterned import pattern_basis
 from ..progress import Progress
 from ..svbrdf import SVBRDF
 
@@ -304,8 +305,6 @@ def shade_points(
                     out[s : s + chunk] = shade(rig, weights, pts.take(slice(s, s + chunk)))
                     bar.update(min(chunk, n - s))
             return out
-        import multiprocessing as mp
-
         with single_threaded_children():  # spawned on demand while submitting: keep the settings meanwhile
             ex = ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn"),
                                      initializer=_init_worker, initargs=(rig, weights))

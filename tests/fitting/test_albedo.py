@@ -7,7 +7,8 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from svbrdf_tool.fitting.albedo import box_lsq_2, rgb_albedo
-from svbrdf_tool.fitting.synthetic import random_texels, render_rgb
+from svbrdf_tool.fitting.synthetic import render_rgb
+from svbrdf_tool.physics.sampling import random_materials
 
 ATOL_QP = 1e-9  # exact active-set enumeration against scipy's bounded least squares (float64)
 RTOL_RGB = 1e-4  # float32 basis on 12,288 LEDs against the float64 renders
@@ -33,7 +34,7 @@ def test_box_lsq_2_matches_scipy(upper):
 
 
 def test_rgb_albedo_recovery_is_exact_without_noise(rig32, rig64):
-    p = random_texels(48, seed=41)
+    p = random_materials(48, seed=41)
     rng = np.random.default_rng(2)
     rd, rs = rng.uniform(0, 1, (48, 3)), rng.uniform(0, 10, (48, 3))
     P = rng.integers(0, 256, (16, rig64.n_leds)) / 255.0
@@ -51,7 +52,7 @@ def test_rgb_albedo_recovery_is_exact_without_noise(rig32, rig64):
 
 
 def test_rgb_albedo_respects_bounds_and_led_colours(rig32, rig64):
-    p = random_texels(8, seed=42)
+    p = random_materials(8, seed=42)
     rng = np.random.default_rng(3)
     P = rng.integers(0, 256, (12, rig64.n_leds)) / 255.0
     rd = np.tile([0.9, 0.5, 0.1], (8, 1))

@@ -7,7 +7,8 @@ import pytest
 
 from svbrdf_tool.fitting.diffuse import GroupBasisTable, GroupLayout, fit_diffuse, group_basis, rho_d_at
 from svbrdf_tool.physics import view_direction
-from svbrdf_tool.fitting.synthetic import angle_deg, random_texels, render
+from svbrdf_tool.fitting.synthetic import angle_deg, render
+from svbrdf_tool.physics.sampling import random_materials
 
 TOL_EXACT_DEG = 1e-5  # noise-free: float32 lumitexels and float64 solve (measured ~1e-6)
 RTOL_TABLE = 1e-4  # bicubic interpolation on a 10 mm grid (measured 1.1e-5 relative to max |A|)
@@ -16,7 +17,7 @@ TOL_TABLE_DEG = 1e-3  # normal error caused by the interpolation, noise-free
 
 @pytest.fixture(scope="module")
 def case(rig32, rig64):
-    p = random_texels(200, seed=31)
+    p = random_materials(200, seed=31)
     layout = GroupLayout.build(rig32)
     return p, layout, group_basis(rig32, layout, p["pos"])
 

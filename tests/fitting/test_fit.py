@@ -24,7 +24,8 @@ from svbrdf_tool.fitting import (
     fit_lumitexels,
 )
 from svbrdf_tool.physics import ALPHA_MAX, ALPHA_MIN
-from svbrdf_tool.fitting.synthetic import angle_deg, canonical_truth, random_texels, render, render_rgb
+from svbrdf_tool.fitting.synthetic import angle_deg, canonical_truth, render, render_rgb
+from svbrdf_tool.physics.sampling import random_materials
 
 N = 300
 NOISE = 0.02
@@ -51,7 +52,7 @@ def errors(res, p):
 
 @pytest.fixture(scope="module")
 def truth():
-    return random_texels(N, seed=51)
+    return random_materials(N, seed=51)
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +146,7 @@ def test_rgb_albedo_recovered_exactly_without_noise(rig32, rig64, truth):
 
 
 def _single(n, **over):
-    p = random_texels(n, seed=61)
+    p = random_materials(n, seed=61)
     p.update({k: np.broadcast_to(np.asarray(v, float), (n,) + np.shape(v)).copy() for k, v in over.items()})
     return p
 
@@ -169,7 +170,7 @@ def test_mirror_like_anisotropic(rig32, rig64):
 
 
 def test_isotropic_texels_get_the_canonical_tangent(rig32, rig64):
-    p = random_texels(40, seed=64)
+    p = random_materials(40, seed=64)
     p["ay"] = p["ax"].copy()
     dg, sp = render(rig64, p)
     cfg = FitConfig(coarse_iterations=15, fine_iterations=6)
@@ -287,7 +288,7 @@ def test_small_device_and_empty_input():
     rig, rig64 = Rig.from_device(dev), Rig.from_device(dev, dtype=np.float64)
     empty = fit_lumitexels(rig, np.zeros((0, 3)), np.zeros((0, rig.n_groups)), np.zeros((0, rig.n_leds)))
     assert len(empty) == 0
-    p = random_texels(150, seed=72)
+    p = random_materials(150, seed=72)
     dg, sp = render(rig64, p, noise=NOISE, seed=73)
     r = fit_lumitexels(rig, p["pos"], dg, sp)
     e = errors(r, p)
@@ -303,12 +304,11 @@ def test_a_dead_worker_is_an_error_not_a_hang():
 
     from svbrdf_tool.device import load_device
     from svbrdf_tool.errors import SvbrdfError
-    from svbrdf_tool.fitting import fit as fit_mod
-    from svbrdf_tool.fitting import shutdown_pool
+    from svbrdf_tool.fitting import pool, shutdown_pool
     from svbrdf_tool.physics import Rig
 
     rig = Rig.from_device(load_device("builtin:lightstage-mini"))
-    p = random_texels(2000, seed=5)
+    p = random_materials(2000, seed=5)
     dg, sp = render(rig, p)
     pos, dg, sp = np.tile(p["pos"], (40, 1)), np.tile(dg, (40, 1)), np.tile(sp, (40, 1))  # 80,000 texels: ~12 s here
     shutdown_pool()
@@ -317,8 +317,8 @@ def test_a_dead_worker_is_an_error_not_a_hang():
     def kill_one():
         t0 = time.monotonic()
         while time.monotonic() - t0 < 60:
-            pool = fit_mod._POOL
-            procs = list((getattr(pool, "_processes", None) or {}).values()) if pool is not None else []
+            shared = pool.shared_pool()
+            procs = shared.processes if shared is not None else []
             if len(procs) == 2:
                 time.sleep(0.5)  # both workers exist (the pool holds them until all have started): it is fitting
                 os.kill(procs[0].pid, signal.SIGKILL)
@@ -335,7 +335,7 @@ def test_a_dead_worker_is_an_error_not_a_hang():
         assert time.monotonic() - t0 < 120
     finally:
         th.join()
-    assert killed and fit_mod._POOL is None  # the broken pool was let go
+    assert killed and pool.shared_pool() is None  # the broken pool was let go
     try:
         r = fit_lumitexels(rig, p["pos"][:600], dg[:600], sp[:600], workers=2)  # a fresh pool
         assert np.all(np.isfinite(r.normal))
@@ -352,14 +352,13 @@ def test_pool_workers_all_start_single_threaded(monkeypatch):
     from pathlib import Path
 
     from svbrdf_tool.device import load_device
-    from svbrdf_tool.fitting import fit as fit_mod
-    from svbrdf_tool.fitting import shutdown_pool
+    from svbrdf_tool.fitting import pool, shutdown_pool
     from svbrdf_tool.physics import Rig
 
     if not Path("/proc/self/environ").exists():
         pytest.skip("needs /proc")
     rig = Rig.from_device(load_device("builtin:lightstage-mini"))
-    p = random_texels(1200, seed=6)
+    p = random_materials(1200, seed=6)
     dg, sp = render(rig, p)
     shutdown_pool()
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "4")
@@ -368,7 +367,7 @@ def test_pool_workers_all_start_single_threaded(monkeypatch):
         fit_lumitexels(rig, p["pos"][:600], dg[:600], sp[:600], workers=3, config=FitConfig(chunk=300))
         for _ in range(2):  # later calls start nothing
             fit_lumitexels(rig, p["pos"], dg, sp, workers=3)
-        procs = list(fit_mod._POOL._processes.values())
+        procs = pool.shared_pool().processes
         assert len(procs) == 3
         for proc in procs:
             env = Path(f"/proc/{proc.pid}/environ").read_bytes().split(b"\0")
@@ -392,7 +391,7 @@ def test_a_failed_call_does_not_hang_another_thread_sharing_the_pool():
     from svbrdf_tool.physics import Rig
 
     rig = Rig.from_device(load_device("builtin:lightstage-mini"))
-    p = random_texels(2000, seed=5)
+    p = random_materials(2000, seed=5)
     dg, sp = render(rig, p)
     big = [np.tile(a, (10, 1)) for a in (p["pos"], dg, sp)]
     bad = big[1].copy()
@@ -425,28 +424,32 @@ def test_ctrl_c_while_the_pool_starts_leaves_no_worker(monkeypatch):
     Found by CI: a Ctrl-C 1.5 s into a 2-worker reconstruct left one worker blocked in the barrier for its
     120 s timeout, holding the terminal's pipes open after the parent had exited.
     """
+    import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing.connection import wait as wait_any
 
     from svbrdf_tool.device import load_device
-    from svbrdf_tool.fitting import fit as fit_mod
+    from svbrdf_tool.fitting import shutdown_pool
     from svbrdf_tool.fitting.fit import FitContext
+    from svbrdf_tool.fitting.pool import WorkerPool
     from svbrdf_tool.physics import Rig
 
     rig = Rig.from_device(load_device("builtin:lightstage-mini"))
+    shutdown_pool()
+    before = set(multiprocessing.active_children())
     seen, procs = [], []
     submit = ProcessPoolExecutor.submit
 
     def interrupted_second_submit(self, *args, **kwargs):
         seen.append(self)
         if len(seen) == 2:
-            procs.extend(self._processes.values())
+            procs.extend(set(multiprocessing.active_children()) - before)
             raise KeyboardInterrupt
         return submit(self, *args, **kwargs)
 
     monkeypatch.setattr(ProcessPoolExecutor, "submit", interrupted_second_submit)
     with pytest.raises(KeyboardInterrupt):
-        fit_mod._spawn_pool(2, FitContext.build(rig, FitConfig(), np.zeros((0, 3))))
+        WorkerPool(2, FitContext.build(rig, FitConfig(), np.zeros((0, 3))))
     assert len(procs) == 1  # the first submit started one worker, which then waited for the second
     # ended: its sentinel is readable (is_alive() could still say True here: the executor's manager thread may have
     # reaped the process and not yet stored its exit code, so waitpid from this thread finds no child)

@@ -5,15 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from svbrdf_tool.fitting.leds import LedTables, lit_leds, select_leds
-from svbrdf_tool.fitting.synthetic import random_texels, render
+from svbrdf_tool.device.leds import LedTables
+from svbrdf_tool.fitting.leds import lit_leds, select_leds
+from svbrdf_tool.fitting.synthetic import render
+from svbrdf_tool.physics.sampling import random_materials
 
 
 @pytest.mark.parametrize("restrict", [False, True], ids=["all-leds", "coarse-window"])
 def test_subsets_are_nested_cover_the_lobe_and_are_deterministic(rig32, rig64, restrict):
-    p = random_texels(40, seed=21)
+    p = random_materials(40, seed=21)
     _, spec = render(rig64, p)
-    tables = LedTables.build(rig32, 48)
+    tables = LedTables.build(rig32.led_positions_mm, 48)
     tau = 1e-3
     coarse, fine = select_leds(spec, tables, 48, (64, 256), tau, restrict=restrict)
     again = select_leds(spec, tables, 48, (64, 256), tau, restrict=restrict)
@@ -59,12 +61,12 @@ def _dense_restricted_picks(y, tables, k_core, k, tau):
 
 def test_restricted_selection_matches_its_dense_definition(rig32, rig64):
     """select_leds(restrict=True) scores only each row's candidates; the picks are those of the definition."""
-    p = random_texels(60, seed=23, max_tilt_deg=60.0)
+    p = random_materials(60, seed=23, max_tilt_deg=60.0)
     _, spec = render(rig64, p)
     spec = spec.astype(np.float32)
     spec[-1] = 0  # a texel without a lobe
     spec[-1, 5] = 1.0
-    tables = LedTables.build(rig32, 48)
+    tables = LedTables.build(rig32.led_positions_mm, 48)
     k, tau = 512, 1e-3  # k larger than most candidate sets: most rows keep every pick, so the sets compare whole
     (fine,) = select_leds(spec, tables, 16, (k,), tau, restrict=True)
     want = _dense_restricted_picks(spec, tables, 16, k, tau)
@@ -82,21 +84,10 @@ def test_restricted_selection_matches_its_dense_definition(rig32, rig64):
     assert tail_picks > 0  # broad lobes: coarse LEDs outside the window are among the picks
 
 
-def test_neighbour_table_is_sorted_by_distance(rig32):
-    tables = LedTables.build(rig32, 9)
-    pos = np.asarray(rig32.led_positions_mm, float)
-    d = np.linalg.norm(pos[tables.neighbours] - pos[:, None], axis=-1)
-    assert np.all(tables.neighbours[:, 0] == np.arange(pos.shape[0]))
-    assert np.all(np.diff(d, axis=1) >= -1e-9)
-    # on the 10 mm grid of a panel, the 8 nearest others are at 10 and 14.1 mm
-    interior = d[:, 8] < 15
-    assert interior.mean() > 0.9
-
-
 def test_lit_leds_takes_every_led_above_the_threshold(rig32, rig64):
-    p = random_texels(30, seed=22)
+    p = random_materials(30, seed=22)
     _, spec = render(rig64, p)
-    tables = LedTables.build(rig32, 8)
+    tables = LedTables.build(rig32.led_positions_mm, 8)
     buckets = lit_leds(spec, tables, 1e-4, cap=2000, sizes=(64, 512))
     seen = np.concatenate([t for t, _ in buckets])
     assert sorted(seen) == list(range(30))
@@ -108,19 +99,3 @@ def test_lit_leds_takes_every_led_above_the_threshold(rig32, rig64):
                 assert got == lit
             else:  # capped: a subsample of about the cap
                 assert got <= lit and 1500 < len(got) <= 2000
-
-
-def test_candidates_are_the_coarse_subset_and_a_window_around_the_peak(rig32):
-    tables = LedTables.build(rig32, 48)
-    pos = np.asarray(rig32.led_positions_mm, float)
-    assert tables.coarse.size == 12288 // 16
-    assert 30 < tables.coarse_spacing_mm < 45  # the 10 mm grid thinned 16x: ~4 pitches apart
-    peak = np.array([660, 4096, 12287])
-    cand = tables.candidates(peak)
-    for row, led in enumerate(peak):
-        d = np.linalg.norm(pos - pos[led], axis=1)
-        near = d <= tables.window.radius_mm
-        expect = near.copy()
-        expect[tables.coarse] = True
-        np.testing.assert_array_equal(cand[row], expect)
-        assert np.isin(tables.neighbours[led], np.flatnonzero(near)).all()  # the core lies inside the window

@@ -6,12 +6,13 @@ import pytest
 
 from svbrdf_tool.fitting.diffuse import GroupLayout
 from svbrdf_tool.fitting.reference import fit_reference_texel
-from svbrdf_tool.fitting.synthetic import angle_deg, canonical_truth, random_texels, render
+from svbrdf_tool.fitting.synthetic import angle_deg, canonical_truth, render
+from svbrdf_tool.physics.sampling import random_materials
 
 
 @pytest.mark.slow
 def test_reference_recovers_noise_free_texels(rig64):
-    p = random_texels(3, seed=71)
+    p = random_materials(3, seed=71)
     dg, sp = render(rig64, p)
     layout = GroupLayout.build(rig64)
     _, big, small = canonical_truth(p)

@@ -10,11 +10,13 @@ import pytest
 from svbrdf_tool.fitting import FitConfig, fit_lumitexels
 from svbrdf_tool.fitting.albedo import albedo_weights, rgb_albedo
 from svbrdf_tool.fitting.diffuse import GroupLayout
-from svbrdf_tool.fitting.fit import _rig_key, led_tables
-from svbrdf_tool.fitting.patterned import pattern_basis
+from svbrdf_tool.device.leds import led_tables
+from svbrdf_tool.fitting.fit import rig_key
+from svbrdf_tool.physics.patterned import pattern_basis
 from svbrdf_tool.fitting.refine import (PatternGroupTable, RefineConfig, _lit_sum, exact_group_moments,
                                         refine_texels)
-from svbrdf_tool.fitting.synthetic import angle_deg, random_texels, render, render_rgb
+from svbrdf_tool.fitting.synthetic import angle_deg, render, render_rgb
+from svbrdf_tool.physics.sampling import random_materials
 from svbrdf_tool.physics import view_direction
 
 N = 128
@@ -30,7 +32,7 @@ def patterns(device12288):
 
 @pytest.fixture(scope="module")
 def scene(rig64, patterns):
-    p = random_texels(N, 11, max_tilt_deg=30)
+    p = random_materials(N, 11, max_tilt_deg=30)
     rng = np.random.default_rng(12)
     p["rho_d_rgb"] = np.clip(p["rho_d"][:, None] * rng.uniform(0.5, 1.0, (N, 3)), 0.02, 1)
     p["rho_s_rgb"] = np.clip(np.repeat(p["rho_s"][:, None], 3, 1) * 0.3, 0.05, 10)
@@ -54,8 +56,8 @@ def _perturbed(p, deg: float, factor: float, seed: int = 3):
 
 def _refine(rig32, patterns, p, meas, n0, t0, ax0, ay0, cfg=RefineConfig()):
     rd0, rs0, _, a0, b0 = rgb_albedo(rig32, p["pos"], n0, t0, ax0, ay0, meas, patterns, return_basis=True)
-    tab = led_tables(rig32, cfg.k_leds)
-    return refine_texels(cfg, rig32, _rig_key(rig32), GroupLayout.build(rig32), tab.coarse, tab.neighbours,
+    tab = led_tables(rig32.led_positions_mm, cfg.k_leds)
+    return refine_texels(cfg, rig32, rig_key(rig32), GroupLayout.build(rig32), tab.coarse, tab.neighbours,
                          albedo_weights(rig32, patterns), p["pos"], p["wo"], n0, t0, ax0, ay0, rd0, rs0, meas, a0, b0,
                          np.array([1.0, 10.0]))
 
@@ -108,7 +110,7 @@ def test_exact_start_stays_exact_and_residual_is_the_noise_floor(rig32, patterns
 
 @pytest.mark.slow
 def test_fit_lumitexels_with_refinement_is_the_same_with_two_workers(rig32, rig64, patterns):
-    p = random_texels(600, 21, max_tilt_deg=30)
+    p = random_materials(600, 21, max_tilt_deg=30)
     dg, sp = render(rig64, p, noise=0.3, seed=2)  # lumitexels this noisy give a start worth refining
     meas = render_rgb(rig64, p, np.repeat(p["rho_d"][:, None], 3, 1), np.repeat(p["rho_s"][:, None], 3, 1), patterns)
     cfg = FitConfig.refined(chunk=200)

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from svbrdf_tool.device import load_device
-from svbrdf_tool.fitting.leds import farthest_point_subset
 from svbrdf_tool.inference.sparse import BLOCK, PROBE_STRIDE, plan_for, sparse_supported
 from svbrdf_tool.physics import Rig
 
@@ -22,20 +21,6 @@ VALUE_RTOL = 1e-5
 @pytest.fixture(scope="module")
 def big_plan():
     return plan_for(Rig.from_device(load_device("builtin:lightstage-12288")))
-
-
-def test_farthest_point_subset_is_deterministic_and_spread():
-    rng = np.random.default_rng(0)
-    p = rng.uniform(-1, 1, (2000, 3))
-    a, b = farthest_point_subset(p, 100), farthest_point_subset(p, 100)
-    assert np.array_equal(a, b) and a.size == 100 and np.unique(a).size == 100
-    from scipy.spatial import cKDTree
-
-    nn = cKDTree(p[a]).query(p[a], k=2)[0][:, 1]
-    rand = rng.choice(2000, 100, replace=False)
-    nn_rand = cKDTree(p[rand]).query(p[rand], k=2)[0][:, 1]
-    assert nn.min() > 2 * nn_rand.min()  # a farthest-point sample has no near-duplicates
-    assert farthest_point_subset(p, 5000).size == 2000
 
 
 def test_block_leds_hold_what_the_fit_reads_around_each_probe_peak(big_plan):

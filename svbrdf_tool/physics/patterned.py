@@ -7,9 +7,9 @@ channel intensities) :func:`pattern_basis` returns::
 
 with ``Ddiff, Sspec`` the unit-albedo diffuse and specular lumitexels of
 docs/design.md section 3 -- the values of :func:`svbrdf_tool.physics.lumitexel_basis`
-(and of :func:`svbrdf_tool.fitting.forward.full_basis`) -- without ever holding
+(and of :func:`svbrdf_tool.physics.kernels.full_basis`) -- without ever holding
 the (N, L) lumitexels.  It implements these formulas of section 3 (nothing
-else, no LED culling, no tables; ``tests/fitting/test_patterned.py`` proves it
+else, no LED culling, no tables; ``tests/physics/test_patterned.py`` proves it
 equal to the shared physics within float32 rounding)::
 
     wi = (x_l - x_p) / r,  r = |x_l - x_p|,  wo = normalize(x_cam - x_p)
@@ -60,15 +60,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..physics.ggx import F0
-from ..physics.lumitexel import MM_PER_M, Rig
+from .ggx import F0
+from .kernels import R2_FLOOR_MM2
+from .lumitexel import MM_PER_M, Rig
 
 F32 = np.float32
 #: Default (point, LED) pairs per block: 64 k pairs, 256 KB per float32 work array (measured fastest here among 16-256 k).
 BLOCK_PAIRS = 1 << 16
 #: LEDs per block at most (the rest of the block is points, 128 by default: the weight product is fastest with >= 128 rows).
 LED_BLOCK = 512
-_R2_FLOOR = 1e-12  # mm^2, as the shared physics (light_geometry)
 
 
 def _led_matrix(rig: Rig) -> np.ndarray:
@@ -164,7 +164,7 @@ def pattern_basis(rig: Rig, positions_mm, frame, ax, ay, weights, block_pairs: i
     cn_buf = np.empty(size, F32)
     # np.maximum and np.divide run faster against arrays than against scalars (maximum ~5x, numpy 2)
     zero_buf = np.zeros(size, F32)
-    floor_buf = np.full(size, F32(_R2_FLOOR), F32)
+    floor_buf = np.full(size, F32(R2_FLOOR_MM2), F32)
     ones_buf = np.ones(size, F32)
     bufs = [np.empty(size, F32) for _ in range(5)]
     ds_buf = np.empty(2 * size, F32)  # diffuse rows, then specular rows: one weight product per block

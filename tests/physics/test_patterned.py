@@ -7,9 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from svbrdf_tool.fitting.forward import full_basis, orthonormal_frame
-from svbrdf_tool.fitting.patterned import pattern_basis
-from svbrdf_tool.physics import lumitexel_basis
+from svbrdf_tool.physics import frame_matrix, lumitexel_basis
+from svbrdf_tool.physics.kernels import full_basis
+from svbrdf_tool.physics.patterned import pattern_basis
 
 # Tolerances against the float64 physics, relative to the row's largest value (sums of non-negative terms):
 # diffuse: float32 per-pair products and float32 block sums over 12,288 LEDs (measured ~2e-7)
@@ -72,7 +72,7 @@ def test_matches_lumitexel_basis_times_weights(rig32, rig64, profiled, case, wit
     r32, r64 = profiled if with_profile else (rig32, rig64)
     pos, normal, tangent, ax, ay = case
     W = _coloured_weights(r64.n_leds, 4, seed=1)
-    frame = orthonormal_frame(normal, tangent)
+    frame = frame_matrix(normal, tangent)
     A, B = pattern_basis(r32, pos, frame, ax, ay, W, block_pairs=5000)
     d, s = lumitexel_basis(r64, pos, normal, tangent, ax, ay)
     facing_away = np.einsum("ni,ni->n", frame[:, :, 2], r64.camera_centre_mm - pos) <= 0
@@ -85,7 +85,7 @@ def test_matches_lumitexel_basis_times_weights(rig32, rig64, profiled, case, wit
 def test_matches_full_basis_times_weights(rig32, case):
     pos, normal, tangent, ax, ay = case
     W = _coloured_weights(rig32.n_leds, 3, seed=2)
-    frame = orthonormal_frame(normal, tangent)
+    frame = frame_matrix(normal, tangent)
     A, B = pattern_basis(rig32, pos, frame, ax, ay, W)
     d, s = full_basis(rig32, pos, frame, ax, ay)
     _assert_rows_close(A, d.astype(np.float64) @ W, RTOL_DIFFUSE)
@@ -100,7 +100,7 @@ def test_gray_duplicate_columns_and_led_intensity(rig32, rig64, case):
     W = np.repeat(P, 3, axis=1)  # three identical channels per pattern
     gray = rng.uniform(0.5, 2.0, rig64.n_leds)
     r32, r64 = replace(rig32, led_intensity=gray.astype(np.float32)), replace(rig64, led_intensity=gray)
-    frame = orthonormal_frame(normal, tangent)
+    frame = frame_matrix(normal, tangent)
     A, B = pattern_basis(r32, pos, frame, ax, ay, W)
     A1, B1 = pattern_basis(r32, pos, frame, ax, ay, P)
     np.testing.assert_array_equal(A, np.repeat(A1, 3, axis=1))
@@ -113,7 +113,7 @@ def test_gray_duplicate_columns_and_led_intensity(rig32, rig64, case):
 def test_blocking_does_not_change_values_beyond_rounding(rig32, case):
     pos, normal, tangent, ax, ay = case
     W = _coloured_weights(rig32.n_leds, 2, seed=4)
-    frame = orthonormal_frame(normal, tangent)
+    frame = frame_matrix(normal, tangent)
     A0, B0 = pattern_basis(rig32, pos, frame, ax, ay, W)
     A1, B1 = pattern_basis(rig32, pos, frame, ax, ay, W, block_pairs=3000)
     _assert_rows_close(A1, A0, 1e-6)  # only the float32 BLAS sums' grouping differs
@@ -124,7 +124,7 @@ def test_blocking_does_not_change_values_beyond_rounding(rig32, case):
 def test_empty_and_single_point(rig32, rig64, case, n):
     pos, normal, tangent, ax, ay = (a[:n] for a in case)
     W = _coloured_weights(rig32.n_leds, 2, seed=5)
-    frame = orthonormal_frame(normal, tangent) if n else np.zeros((0, 3, 3))
+    frame = frame_matrix(normal, tangent) if n else np.zeros((0, 3, 3))
     A, B = pattern_basis(rig32, pos, frame, ax, ay, W)
     assert A.shape == B.shape == (n, 6)
     if n:
@@ -136,4 +136,4 @@ def test_empty_and_single_point(rig32, rig64, case, n):
 def test_weights_of_the_wrong_length_are_refused(rig32, case):
     pos, normal, tangent, ax, ay = case
     with pytest.raises(ValueError, match="weights must be"):
-        pattern_basis(rig32, pos, orthonormal_frame(normal, tangent), ax, ay, np.ones((10, 2)))
+        pattern_basis(rig32, pos, frame_matrix(normal, tangent), ax, ay, np.ones((10, 2)))
