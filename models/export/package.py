@@ -25,11 +25,14 @@ from pathlib import Path
 import numpy as np
 
 from .._version import __version__
-from ..errors import InputError
+from ..device import load_device
+from ..errors import InputError, SvbrdfError
 from ..outdir import atomic_output_dir
-from ..patterns import patterns_sha256, quantize
-from ..schema import read_json
+from ..patterns import load_patterns, patterns_sha256, quantize
+from ..safety import check_output, check_replaceable
+from ..schema import read_json, validate
 from .graph import OPSET, WeightsError, build_model, check_model, check_weights
+from .probe import simulated_measurements
 
 SELF_CHECK_RTOL = 1e-4
 """Export refuses a graph whose ONNX Runtime lumitexels differ from the float64 reference by
@@ -71,7 +74,7 @@ def self_check(model_bytes: bytes, w: dict, n_rows: int = 512, seed: int = 0, pr
     plus ``probe`` (e.g. :func:`svbrdf_tool.export.probe.simulated_measurements`).
     Returns ``{"rows", "experts_reached", "max_rel_diffuse", "max_rel_specular"}``.
     """
-    import onnxruntime as ort
+    import onnxruntime as ort  # the self-check only (onnx, not onnxruntime, builds the graph)
 
     rng = np.random.default_rng(seed)
     K = w["n_patterns"]
@@ -181,8 +184,6 @@ def write_package(out_dir, weights: dict, patterns: np.ndarray, *, name: str, de
     inputs : iterable of (label, path)
         What ``out_dir`` must not be, contain or lie inside (:func:`svbrdf_tool.safety.check_output`).
     """
-    from ..schema import validate
-
     try:
         w = check_weights(weights)
     except WeightsError as e:
@@ -272,8 +273,7 @@ def export_run(run_dir, out_dir, name: str | None = None, overwrite: bool = Fals
     output path may be"); both are checked before the run is read, and again by the
     atomic output folder.
     """
-    from ..patterns import load_patterns
-    from ..safety import check_output, check_replaceable
+    # torch only here, where a training run is read: the card and graph functions above need none
     from ..training.checkpoint import load_trained_model
     from ..training.models import export_weights
 
@@ -322,9 +322,6 @@ def export_run(run_dir, out_dir, name: str | None = None, overwrite: bool = Fals
 
 def _builtin_device(device: dict):
     """The built-in preset named in ``device`` if its fingerprint matches, else None."""
-    from ..device import load_device
-    from ..errors import SvbrdfError
-
     try:
         dev = load_device(f"builtin:{device.get('name')}")
     except SvbrdfError:
@@ -334,8 +331,6 @@ def _builtin_device(device: dict):
 
 def _device_probe(device: dict, patterns, n: int = 512):
     """Simulated measurements on the run's device when it is a built-in preset with that fingerprint, else None."""
-    from .probe import simulated_measurements
-
     dev = _builtin_device(device)
     if dev is None:
         return None

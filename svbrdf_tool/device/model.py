@@ -1,8 +1,9 @@
 """The lightstage device: LEDs, camera, sample region and radiometry (docs/design.md section 4).
 
-A :class:`Device` is loaded from ``device.json`` (+ an optional ``.npz`` of LED
-arrays), or built from a preset (``builtin:NAME`` or just ``NAME``, see
-:data:`svbrdf_tool.device.presets.DEVICE_PRESETS`).  Its :attr:`Device.fingerprint`
+A :class:`Device` is read from ``device.json`` (+ an optional ``.npz`` of LED
+arrays, :func:`device_from_json`), or built by a preset
+(:data:`svbrdf_tool.device.presets.DEVICE_PRESETS`); :func:`svbrdf_tool.device.load_device`
+takes either (:mod:`svbrdf_tool.device.load`).  Its :attr:`Device.fingerprint`
 is the sha256 of the canonical content (geometry, radiometry, camera; not the
 name), so two files describing the same device agree.
 """
@@ -22,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, OutputError
-from ..safety import path_too_long, shown_path
-from ..schema import read_json, validate
+from ..io.images import read_image, write_exr
+from ..safety import check_output, path_too_long, shown_path
+from ..schema import validate
 from .camera import Camera
 
 FORMAT = "svbrdf-tool/device"
@@ -194,8 +196,6 @@ class Device:
         are written under hidden temporary names and renamed into place, device.json last, so
         a failure leaves none of them.
         """
-        from ..safety import check_output
-
         given, path = path, Path(path)
         if path.suffix.lower() == ".npz":
             raise OutputError("a device file's name must not end in .npz: its LED arrays go to <name>.npz beside it",
@@ -221,8 +221,6 @@ class Device:
                                     intensity=self.led_intensity, groups=self.led_groups, panel_rc=self.led_panel_rc)
             doc = self.to_json(arrays_file=npz.name)
             if ff is not None:
-                from ..io.images import write_exr
-
                 write_exr(temps[ff], self.flat_field)
                 doc["radiometry"]["flat_field"] = ff.name
             temps[path].write_text(json.dumps(doc, indent=1) + "\n")
@@ -389,8 +387,6 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
     cm = _bounded("radiometry.color_matrix", rad.get("color_matrix", np.eye(3)), MAX_MATRIX_ENTRY, path)
     flat = None
     if "flat_field" in rad:
-        from ..io.images import read_image
-
         flat_path = _inside(base_dir, rad["flat_field"], "radiometry.flat_field", path)
         sources.append(("device file's flat field", os.fspath(flat_path)))
         flat = read_image(flat_path, channels=3)
@@ -417,41 +413,3 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
         flat_field=flat,
         sources=tuple(sources),
     )
-
-
-@functools.lru_cache(maxsize=8)
-def _preset(name: str) -> Device:
-    from .presets import DEVICE_PRESETS
-
-    return DEVICE_PRESETS[name]()
-
-
-def load_device(name_or_path: str | os.PathLike | Device, base_dir: str | os.PathLike | None = None) -> Device:
-    """Load a device: a :class:`Device`, a preset name (``builtin:NAME`` or ``NAME``) or a device.json path.
-
-    Relative paths are resolved against ``base_dir`` (default: the working directory).
-
-    >>> load_device("builtin:lightstage-12288").n_leds
-    12288
-    """
-    from .presets import DEVICE_PRESETS
-
-    if isinstance(name_or_path, Device):
-        return name_or_path
-    s = os.fspath(name_or_path)
-    if s.startswith("builtin:") or (s in DEVICE_PRESETS):
-        name = s.split(":", 1)[1] if s.startswith("builtin:") else s
-        if name not in DEVICE_PRESETS:
-            raise InputError(f"unknown device preset '{name}'; valid presets: {', '.join(sorted(DEVICE_PRESETS))}")
-        return _preset(name)
-    path = Path(s)
-    if base_dir is not None and not path.is_absolute():
-        path = Path(base_dir) / path
-    if path.is_dir():
-        path = path / "device.json"
-    if not path.exists():
-        raise InputError(
-            f"no such device file (and not a preset; valid presets: {', '.join(sorted(DEVICE_PRESETS))})", path
-        )
-    doc = read_json(path)
-    return device_from_json(doc, path=path, base_dir=path.parent)

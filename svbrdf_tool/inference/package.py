@@ -25,6 +25,8 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import InputError, MismatchError
+from ..patterns import load_patterns, patterns_sha256
+from ..progress import Progress
 from ..safety import path_too_long, shown_path
 from ..schema import read_json
 from .session import DEFAULT_THREADS, open_session
@@ -112,8 +114,6 @@ class ModelPackage:
 
     def patterns(self) -> np.ndarray:
         """The package's patterns, float32 (K, L) on the 8-bit grid."""
-        from ..patterns import load_patterns
-
         return load_patterns(self.path / self.card["patterns"]["file"], self.n_leds)
 
     # ------------------------------------------------------------------ checks
@@ -284,8 +284,6 @@ class ModelPackage:
     @staticmethod
     def _progress(progress, total):
         if progress is True:
-            from ..progress import Progress
-
             return Progress(total, "inference", unit="texels").__enter__(), True
         if progress is False or progress is None:
             return None, False
@@ -388,8 +386,6 @@ def load_model(model_dir, threads: int = DEFAULT_THREADS, providers=None, spinni
         raise InputError("ONNX file named by card.json not found", onnx_path)
     if file_sha256(onnx_path) != card["onnx"]["sha256"]:
         raise InputError("file sha256 differs from card.json (model.onnx was changed or replaced)", onnx_path)
-    from ..patterns import load_patterns, patterns_sha256
-
     patterns = load_patterns(pat_path, int(card["n_leds"]))
     if patterns.shape[0] != card["n_patterns"]:
         raise InputError(f"has {patterns.shape[0]} patterns, card.json says {card['n_patterns']}", pat_path)

@@ -20,7 +20,7 @@ DEFAULT_THREADS = 2
 
 def available_providers() -> list[str]:
     """Execution providers to use, in order: CUDA first when present, then CPU."""
-    import onnxruntime as ort
+    import onnxruntime as ort  # on first use: training and the simulator run without onnxruntime
 
     have = ort.get_available_providers()
     order = [p for p in ("CUDAExecutionProvider",) if p in have]
@@ -41,7 +41,7 @@ def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True, arena
         runs.  Off by default: peak RSS at 16,384 rows of the default model is ~3.4 GB
         without it and ~5.2 GB with it, at the same speed (docs/inference.md).
     """
-    import onnxruntime as ort
+    import onnxruntime as ort  # on first use: training and the simulator run without onnxruntime
 
     if int(threads) < 1:
         raise InputError(f"threads must be >= 1, got {threads}")
@@ -61,7 +61,7 @@ def session_options(threads: int = DEFAULT_THREADS, spinning: bool = True, arena
 def open_session(path: str | os.PathLike, threads: int = DEFAULT_THREADS, providers=None, spinning: bool = True,
                  arena: bool = False):
     """An ``onnxruntime.InferenceSession`` for ``path``; a file ONNX Runtime cannot load is an :class:`InputError`."""
-    import onnxruntime as ort
+    import onnxruntime as ort  # on first use: training and the simulator run without onnxruntime
 
     path = Path(path)
     if not path.is_file():

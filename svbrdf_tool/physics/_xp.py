@@ -58,7 +58,7 @@ class _Torch:
     pi = float(np.pi)
 
     def __init__(self):
-        import torch
+        import torch  # only when a tensor is seen: torch stays optional (the runtime has none)
 
         self.t = torch
         self.sqrt = torch.sqrt

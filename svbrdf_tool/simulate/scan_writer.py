@@ -36,8 +36,10 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import zoom
 
 from .._version import __version__
+from ..capture.radiometry import from_device_units
 from ..device import Camera, Device, load_device
 from ..device.presets import DEVICE_PRESETS
 from ..errors import InputError
@@ -184,8 +186,6 @@ def scaled_device(device: Device, factor: float) -> Device:
     cam = scale_camera(device.camera, factor)
     flat = device.flat_field
     if flat is not None:
-        from scipy.ndimage import zoom
-
         flat = zoom(flat, (cam.height / flat.shape[0], cam.width / flat.shape[1], 1), order=1).astype(np.float32)
         flat = flat[: cam.height, : cam.width]
     return replace(device, camera=cam, flat_field=flat)
@@ -395,8 +395,6 @@ def simulate(
 
         # ------------------------------------------------------------ frames
         t0 = time.perf_counter()
-        from ..capture.radiometry import from_device_units
-
         (tmp / "frames").mkdir()
         ext = "tif" if fmt == "tiff16" else "exr"
         rates = [None] * K_all
