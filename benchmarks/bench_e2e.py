@@ -5,6 +5,11 @@ reconstruction's own peak) on a scan and prints the stage timings of its
 report.json, the wall time and the peak RSS.
 
     nice python benchmarks/bench_e2e.py [--scan examples/brushed/scan] [--resolution 1024] [--refine both]
+    nice python benchmarks/bench_e2e.py --resolution 1024 --src /tmp/before --src .   # two checkouts side by side
+
+``--src DIR`` (repeatable) runs the reconstruction with the ``svbrdf_tool`` package of the
+source tree DIR (a ``git worktree`` of an older commit, say), each one after the other in
+the order given, so that two versions are timed on the same machine in one run.
 
 The bundled example has a 256 x 256 camera; at --resolution 1024 ingestion
 samples it bilinearly, so ingest is cheaper than with a 1024 x 1024 camera
@@ -36,8 +41,17 @@ def main(argv=None):
     ap.add_argument("--all-leds", action="store_true", help="pass --all-leds to reconstruct")
     ap.add_argument("--refine", choices=["off", "on", "both"], default="off",
                     help="reconstruct without / with --refine, or both one after the other in this run (their ratio)")
+    ap.add_argument("--src", action="append", default=None,
+                    help="source tree whose svbrdf_tool runs the reconstruction (repeatable; default: this one)")
     args = ap.parse_args(argv)
+    if args.src and args.refine == "both":
+        ap.error("--src and --refine both: give one of them")
     walls = {}
+    if args.src:
+        for src in args.src:
+            print(f"source tree {Path(src).resolve()}")
+            walls[src] = run_once(args, args.refine == "on", src=src)
+        return
     for refine in {"off": [False], "on": [True], "both": [False, True]}[args.refine]:
         walls[refine] = run_once(args, refine)
     if len(walls) == 2:
@@ -50,7 +64,7 @@ _PEAK = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=T
          "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)")
 
 
-def run_once(args, refine: bool):
+def run_once(args, refine: bool, src: str | None = None):
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "recon"
         cmd = [sys.executable, "-m", "svbrdf_tool.cli", "reconstruct", args.scan, "-o", str(out), "--model", args.model,
@@ -58,8 +72,15 @@ def run_once(args, refine: bool):
                "--refine" if refine else "--no-refine"]
         if args.all_leds:
             cmd.append("--all-leds")
+        env = None
+        if src is not None:  # the child imports that tree's svbrdf_tool first
+            import os
+
+            root = str(Path(src).resolve())
+            env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
         t0 = time.perf_counter()
-        done = subprocess.run([sys.executable, "-c", _PEAK, *cmd], check=True, capture_output=True, text=True)
+        done = subprocess.run([sys.executable, "-c", _PEAK, *cmd], check=True, capture_output=True, text=True, env=env,
+                              cwd=None if src is None else str(Path(src).resolve()))
         wall = time.perf_counter() - t0
         peak_mb = float(done.stdout.strip().splitlines()[-1])
         report = json.loads((out / "report.json").read_text())

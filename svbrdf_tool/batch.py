@@ -3,9 +3,10 @@
 Each scan ``SCAN`` gets ``OUT_ROOT/<name of SCAN>`` (a suffix ``-2``, ``-3`` ...
 where names repeat).  A scan whose output folder holds a complete
 ``report.json`` (every file it lists exists) is skipped; an interrupted one left
-no folder in place (outputs are written atomically; its hidden temp folder
-``.NAME.tmp-*`` is removed) and is redone from scratch, and so is one whose
-folder holds an incomplete or unreadable ``report.json``.  A folder at the
+no folder in place (outputs are written atomically) and resumes from the chunks its
+run completed (``reconstruct --resume``: kept in ``.NAME.partial``, or in the hidden
+temp folder ``.NAME.tmp-*`` of a run killed outright, whose other files are removed);
+one whose folder holds an incomplete or unreadable ``report.json`` is redone.  A folder at the
 output path that is not an svbrdf-tool output is never deleted: that scan
 fails with a one-line error.  An output folder that is, contains or lies inside
 any scan, the model or the patterns file of the batch refuses the whole batch
@@ -20,7 +21,6 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
-import shutil
 import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -80,9 +80,12 @@ def output_names(scans) -> list[str]:
 
 
 def _clean_leftovers(out_root: Path) -> None:
-    for p in out_root.glob(".*.tmp-*"):
-        if p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
+    """Temp folders a killed batch left: their completed chunks are kept for the scan's resumed run
+    (``.NAME.partial``), the rest is removed; a folder a live run holds is left alone (:mod:`svbrdf_tool.outdir`)."""
+    from .outdir import salvage_temp_folders
+    from .reconstruct import CHUNKS_DIR
+
+    salvage_temp_folders(out_root, CHUNKS_DIR)
 
 
 _IN_WORKER = False
@@ -130,7 +133,7 @@ def _reconstruct_one(scan: str, out: str, kwargs: dict) -> BatchItem:
 
     t0 = time.perf_counter()
     try:
-        reconstruct_to_folder(scan, out, overwrite=False, **kwargs)
+        reconstruct_to_folder(scan, out, overwrite=False, resume=True, **kwargs)
     except SvbrdfError as e:
         return BatchItem(scan, out, "failed", round(time.perf_counter() - t0, 3), str(e))
     except MemoryError:

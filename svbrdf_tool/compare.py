@@ -23,8 +23,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
 from .errors import InputError
-from .svbrdf import SVBRDF
+
+if TYPE_CHECKING:  # annotations only: svbrdf.py's save writes report.html, which uses this module
+    from .svbrdf import SVBRDF
 
 ANISOTROPIC_RATIO = 1.5
 
@@ -46,10 +51,11 @@ def resample_to(gt: SVBRDF, resolution: int) -> SVBRDF:
     n = unit(_box(gt.normal, f))
     t = _box(gt.tangent * np.sign(gt.tangent[..., :1] + 1e-12), f)  # average axes, not signs
     t = unit(t - np.sum(t * n, -1, keepdims=True) * n)
-    return SVBRDF(
-        diffuse_albedo=_box(gt.diffuse_albedo, f), specular_albedo=_box(gt.specular_albedo, f),
+    return replace(
+        gt, diffuse_albedo=_box(gt.diffuse_albedo, f), specular_albedo=_box(gt.specular_albedo, f),
         normal=n.astype(np.float32), tangent=t.astype(np.float32), roughness=_box(gt.roughness, f),
-        mask=_box(gt.mask[..., None].astype(np.float32), f)[..., 0] > 0.999, sample_size_mm=gt.sample_size_mm,
+        mask=_box(gt.mask[..., None].astype(np.float32), f)[..., 0] > 0.999, expert=None, gate=None, residual=None,
+        meta={},
     )
 
 

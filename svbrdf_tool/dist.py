@@ -1,7 +1,7 @@
 """Scale-out on Ray (optional extra ``dist``): tiles of texels as tasks on actors.
 
 Each actor holds one ONNX Runtime session and the device rig (a
-:class:`~svbrdf_tool.reconstruct.ChunkProcessor`) and processes chunks of
+:class:`~svbrdf_tool.chunks.ChunkProcessor`) and processes chunks of
 texels (inference + GGX fit); results come back in order and are assembled into
 the same maps as the local executor.  The chunking is the same as the local
 executor's, and the fit of a texel does not depend on the other texels of its
@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .chunks import ChunkProcessor
 from .errors import InputError, SvbrdfError
 
 
@@ -69,14 +70,14 @@ def init_ray(address: str | None = None):
 def _actor_class(ray):
     @ray.remote
     class ChunkActor:
-        def __init__(self, model_dir, device, patterns, n_experts, threads, sparse=True, refine=False):
+        def __init__(self, model_dir, device, patterns, n_experts, threads, sparse=True, refine=False, fit_config=None):
             from .inference import load_model
             from .physics import Rig
-            from .reconstruct import ChunkProcessor
 
             net = load_model(model_dir, threads=threads)
             self.proc = ChunkProcessor(net, Rig.from_device(device), patterns, n_experts, workers=1,
-                                       led_intensity_rgb=device.led_intensity, sparse=sparse, refine=refine)
+                                       led_intensity_rgb=device.led_intensity, sparse=sparse, refine=refine,
+                                       fit_config=fit_config)
 
         def process(self, gray, positions_mm, rgb):
             return self.proc(gray, positions_mm, rgb)
@@ -90,7 +91,7 @@ def _one_line(e: BaseException) -> str:
 
 
 def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, actors=None, threads=1, sparse=True,
-               refine=False):
+               refine=False, fit_config=None):
     """Process ``chunks`` (an iterable of ``(gray, positions_mm, rgb)``) on Ray actors; yields results in order.
 
     ``model_dir`` is sent as an absolute path: on a cluster it must name the same
@@ -98,7 +99,8 @@ def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, act
     :class:`SvbrdfError` for bad input) is re-raised here as itself, not wrapped in
     Ray's remote traceback; an actor that dies (its node lost, killed for memory, a
     model that does not load there) is an :class:`SvbrdfError` naming the Ray error
-    in one line.  ``sparse`` and ``refine`` as for :class:`~svbrdf_tool.reconstruct.ChunkProcessor`.
+    in one line.  ``sparse``, ``refine`` and ``fit_config`` as for :class:`~svbrdf_tool.chunks.ChunkProcessor`;
+    the results are its :class:`~svbrdf_tool.chunks.ChunkResult`.
     """
     ray = init_ray(address)
     from ray.exceptions import RayActorError, RayTaskError
@@ -111,8 +113,8 @@ def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, act
     opts = {"num_cpus": threads}
     if gpus:
         opts["num_gpus"] = max(gpus / n, 0.01)
-    pool = [Actor.options(**opts).remote(str(model_dir), device, np.asarray(patterns), n_experts, threads, sparse, refine)
-            for _ in range(n)]
+    pool = [Actor.options(**opts).remote(str(model_dir), device, np.asarray(patterns), n_experts, threads, sparse, refine,
+                                         fit_config) for _ in range(n)]
     from ray.util import ActorPool
 
     try:

@@ -5,25 +5,127 @@ output at the same path stays untouched until the new one is complete (if the
 final swap itself fails, the earlier output is moved back).  What the target may
 be (never an input, never a scan, model or device folder) is checked first, by
 :mod:`svbrdf_tool.safety`.
+
+Work worth keeping (a reconstruction's completed chunks, :mod:`svbrdf_tool.chunkstore`)
+lives in a subfolder ``keep`` of the temp folder.  A run that fails for any reason but
+bad input (Ctrl-C, SIGTERM, a worker killed for memory, a full disk) moves that subfolder
+to ``.NAME.partial`` beside the target before it removes its temp folder; a run killed
+outright leaves it in its ``.NAME.tmp-*``.  The next run with ``resume`` moves it into its
+own temp folder; every run that succeeds removes the ``.NAME.partial`` of its target.
+Each temp folder is locked (``flock`` on the folder) while its run lives, so that a
+folder another live run is writing is never taken over or removed.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import glob
 import json
 import os
 import shutil
 import uuid
 from pathlib import Path
 
-from .errors import OutputError
+from .errors import InputError, MismatchError, OutputError
 from .safety import check_output, check_replaceable
+
+PARTIAL_SUFFIX = ".partial"
+
+
+def partial_dir(target: str | os.PathLike) -> Path:
+    """``.NAME.partial`` beside ``target``: the work an interrupted run kept for the next one."""
+    target = Path(target).absolute()
+    return target.parent / f".{target.name}{PARTIAL_SUFFIX}"
+
+
+def _lock(folder: Path):
+    """An exclusive ``flock`` on ``folder`` (held until the returned descriptor is closed), or None if another
+    process holds it."""
+    import fcntl
+
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def _unlock(fd) -> None:
+    if fd is not None:
+        os.close(fd)
+
+
+def stale_temp_folders(target: str | os.PathLike) -> list[Path]:
+    """The ``.NAME.tmp-*`` folders beside ``target`` that no live run holds (left by a killed run)."""
+    target = Path(target).absolute()
+    out = []
+    for p in sorted(target.parent.glob(f".{glob.escape(target.name)}.tmp-*")):
+        if p.is_dir() and not p.is_symlink():
+            fd = _lock(p)
+            if fd is not None:
+                _unlock(fd)
+                out.append(p)
+    return out
+
+
+def take_partial(target: str | os.PathLike, keep: str, into: Path) -> bool:
+    """Move the work an interrupted run left for ``target`` to ``into``; True if there was some.
+
+    Looks at ``.NAME.partial`` first, then at the ``keep`` subfolder of the newest temp folder
+    that no live run holds (a run killed outright).  Stale temp folders are removed.
+    """
+    found = False
+    partial = partial_dir(target)
+    if partial.is_dir() and not partial.is_symlink():
+        os.rename(partial, into)
+        found = True
+    stale = sorted(stale_temp_folders(target), key=lambda p: p.stat().st_mtime_ns)
+    for p in reversed(stale):
+        if not found and (p / keep).is_dir():
+            os.rename(p / keep, into)
+            found = True
+        shutil.rmtree(p, ignore_errors=True)
+    return found
+
+
+def salvage_temp_folders(root: str | os.PathLike, keep: str) -> None:
+    """Every ``.NAME.tmp-*`` in ``root`` that no live run holds: its ``keep`` subfolder becomes ``.NAME.partial``
+    (the newest one's, where several), the rest is removed (a batch starting over a root a killed batch left)."""
+    root = Path(root)
+    stale = []
+    for p in root.glob(".*.tmp-*"):
+        if p.is_dir() and not p.is_symlink():
+            fd = _lock(p)
+            if fd is not None:
+                _unlock(fd)
+                stale.append(p)
+    for p in sorted(stale, key=lambda p: p.stat().st_mtime_ns, reverse=True):
+        partial = partial_dir(root / p.name[1:].rsplit(".tmp-", 1)[0])
+        if (p / keep).is_dir() and not (partial.exists() and partial.stat().st_mtime_ns >= (p / keep).stat().st_mtime_ns):
+            keep_partial(p / keep, partial.parent / partial.name[1:-len(PARTIAL_SUFFIX)])
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def keep_partial(source: Path, target: str | os.PathLike) -> None:
+    """Move ``source`` (the ``keep`` subfolder of a failed run) to ``.NAME.partial``, replacing an older one."""
+    partial = partial_dir(target)
+    if partial.exists():
+        shutil.rmtree(partial, ignore_errors=True)
+    try:
+        os.rename(source, partial)
+    except OSError:
+        pass  # could not be kept: removed with the temp folder
 
 
 @contextlib.contextmanager
 def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", overwrite: bool = False,
-                      inputs=()):
+                      inputs=(), keep: str | None = None, resume: bool = False):
     """Yield a temp folder; on success it replaces ``target`` in one rename.
 
     Before anything is created: ``target`` must not be, contain or lie inside any
@@ -32,6 +134,12 @@ def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", ov
     names our format, or ``overwrite`` is set, and never if it holds a scan.json,
     card.json or device.json of something else (:func:`svbrdf_tool.safety.check_replaceable`);
     otherwise :class:`OutputError`.
+
+    ``keep`` names a subfolder of the temp folder that a failed run keeps for the next
+    one (see the module docstring), unless it failed on bad input
+    (:class:`~svbrdf_tool.errors.InputError`, :class:`~svbrdf_tool.errors.MismatchError`);
+    with ``resume`` the work an earlier run kept is moved to that subfolder first.  The
+    subfolder is never part of the output.
     """
     check_output(target, inputs)
     check_replaceable(target, marker, overwrite)
@@ -45,9 +153,14 @@ def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", ov
         tmp.mkdir()
     except OSError as e:
         raise OutputError(f"cannot write here ({e.strerror})", target.parent) from None
+    lock = _lock(tmp)
     old = None
     try:
+        if keep is not None and resume:
+            take_partial(target, keep, tmp / keep)
         yield tmp
+        if keep is not None:
+            shutil.rmtree(tmp / keep, ignore_errors=True)
         if target.exists():
             old = target.parent / f".{target.name}.old-{uuid.uuid4().hex[:8]}"
             os.rename(target, old)
@@ -55,12 +168,20 @@ def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", ov
     except BaseException as e:
         if old is not None and old.exists() and not target.exists():
             os.rename(old, target)  # the swap failed half-way: put the earlier output back
+        if keep is not None and (tmp / keep).is_dir() and not isinstance(e, (InputError, MismatchError)):
+            keep_partial(tmp / keep, target)
         shutil.rmtree(tmp, ignore_errors=True)
+        _unlock(lock)
         if not isinstance(e, OSError):
             raise
         if e.errno == errno.ENOSPC:
             raise OutputError("no space left on device; nothing was written", target) from None
         raise OutputError(f"cannot write output ({e.strerror or e})", getattr(e, "filename", None) or target) from None
+    _unlock(lock)
+    if keep is not None:  # superseded: what interrupted runs of this target left
+        shutil.rmtree(partial_dir(target), ignore_errors=True)
+        for stale in stale_temp_folders(target):
+            shutil.rmtree(stale, ignore_errors=True)
     if old is not None:
         if old.is_symlink():  # the target was a link to a folder: the link was replaced, not its folder
             old.unlink()

@@ -6,8 +6,11 @@ materials, report.json) atomically.  The CLI command ``svbrdf-tool
 reconstruct`` calls the latter.
 
 Memory is bounded by the chunk: decoded lumitexels exist for one chunk of
-texels at a time (``chunk`` rows x 12,288 LEDs x 4 bytes, 0.4 GB at the default 8,192), the
-fitted parameters for all texels (a few floats each).
+texels at a time (``chunk`` rows x 12,288 LEDs x 4 bytes, 0.4 GB at the default 8,192).
+The chunk processing lives in :mod:`svbrdf_tool.chunks`, the completed chunks in a store
+(:mod:`svbrdf_tool.chunkstore`: on disk in the output's temp folder for
+:func:`reconstruct_to_folder`, so that ``resume`` continues an interrupted run), the
+report in :mod:`svbrdf_tool.report`.
 
 Thread safety: one call per thread is safe; each call opens its own inference
 session and process pool.
@@ -17,16 +20,24 @@ from __future__ import annotations
 
 import contextlib
 import os
-import platform
+import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
 
-from ._version import __version__
+from .chunks import CHUNK_QUANTUM, TEXEL_BYTES, TEXEL_FIELDS, ChunkProcessor, ChunkTotals, aligned_chunk, chunk_slices, limit_normals
+from .chunkstore import DiskStore, MemoryStore, measurements_digest, run_identity
 from .errors import InputError
+from .fitting import FitConfig
+from .progress import Progress
+from .report import ReconstructedSVBRDF, build_report
+from .outputs.textures import DEFAULT_TEXTURE_SIZE, material_factor
 from .svbrdf import SVBRDF
+
+__all__ = ["CHUNK_QUANTUM", "ChunkProcessor", "FIT_PRESETS", "ReconstructConfig", "Reconstruction", "aligned_chunk",
+           "default_model_dir", "limit_normals", "reconstruct", "reconstruct_to_folder", "reconstruction_inputs", "run"]
 
 DEFAULT_MODEL_ENV = "SVBRDF_TOOL_MODEL"
 
@@ -49,9 +60,14 @@ def default_model_dir() -> Path:
                      f"nor a source checkout's models/default exists)")
 
 
+FIT_PRESETS = {"default": FitConfig, "accurate": FitConfig.accurate}
+"""The fit presets ``reconstruct --fit`` names (:class:`~svbrdf_tool.fitting.FitConfig` and its
+``accurate`` preset, docs/fitting.md)."""
+
+
 @dataclass(frozen=True)
 class ReconstructConfig:
-    """Settings of one reconstruction (recorded in report.json)."""
+    """Settings of one reconstruction (recorded in report.json); the CLI's defaults are these fields' defaults."""
 
     resolution: int = 1024
     """Texture resolution R (texels per side)."""
@@ -69,6 +85,36 @@ class ReconstructConfig:
     """One chunk's fit overlaps the next chunk's inference (local executor, ``workers > 1``;
     :meth:`ChunkProcessor.pipelined`).  The report's ``inference`` and ``fitting`` timings are
     then sums of overlapping stage times and may add up to more than ``total``."""
+    fit: FitConfig = field(default_factory=FitConfig)
+    """The GGX fit's settings; its LED candidates follow ``sparse`` and its refinement ``refine``."""
+
+    def report(self) -> dict:
+        """JSON-ready, as report.json records it."""
+        return asdict(self)
+
+    def map_settings(self) -> dict:
+        """The settings the maps depend on (not ``workers``, ``threads`` nor ``pipelined``: tested), JSON-ready."""
+        return {k: v for k, v in self.report().items() if k not in ("workers", "threads", "pipelined")}
+
+
+def default_config(**settings) -> ReconstructConfig:
+    """:class:`ReconstructConfig` with ``settings`` checked (one-line :class:`InputError` for a bad value)."""
+    unknown = sorted(set(settings) - {f.name for f in fields(ReconstructConfig)})
+    if unknown:
+        raise TypeError(f"unknown reconstruction settings: {', '.join(unknown)}")
+    return _checked(ReconstructConfig(**settings))
+
+
+def _checked(cfg: ReconstructConfig) -> ReconstructConfig:
+    r = cfg.resolution
+    if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or not 8 <= r <= 8192:
+        raise InputError(f"resolution must be an integer in [8, 8192], got {r}")
+    if cfg.chunk < 1 or cfg.workers < 1 or cfg.threads < 1:
+        raise InputError("chunk, workers and threads must be >= 1")
+    if not isinstance(cfg.fit, FitConfig):
+        raise InputError(f"fit must be a FitConfig, got {type(cfg.fit).__name__}")
+    return replace(cfg, resolution=int(r), chunk=aligned_chunk(cfg.chunk), workers=int(cfg.workers),
+                   threads=int(cfg.threads), sparse=bool(cfg.sparse), refine=bool(cfg.refine))
 
 
 @dataclass
@@ -77,24 +123,6 @@ class Timer:
 
     def add(self, name: str, seconds: float) -> None:
         self.stages[name] = round(self.stages.get(name, 0.0) + seconds, 4)
-
-
-CHUNK_QUANTUM = 256
-"""Chunks of texels start at multiples of this many valid texels (the fitting's own chunk,
-``FitConfig.chunk``, a multiple of its albedo block of 8).  BLAS and ONNX Runtime pick
-kernels by batch size, and a remainder block of a few rows can round differently in the
-last bit, which the fit can amplify; aligned chunks give every texel the same batches
-whatever ``chunk``, ``workers``, ``threads`` or the executor, so the maps are
-byte-identical (tests/production/test_determinism.py)."""
-
-
-def aligned_chunk(chunk: int) -> int:
-    """``chunk`` rounded down to a multiple of :data:`CHUNK_QUANTUM` (at least one quantum).
-
-    >>> aligned_chunk(16384), aligned_chunk(1000), aligned_chunk(7)
-    (16384, 768, 256)
-    """
-    return max(CHUNK_QUANTUM, int(chunk) // CHUNK_QUANTUM * CHUNK_QUANTUM)
 
 
 def _check_model_memory(net, device) -> None:
@@ -114,260 +142,33 @@ def _check_model_memory(net, device) -> None:
             f"lumitexel sums, more than half of this machine's {have / 2**30:.1f} GiB", Path(net.path) / "card.json")
 
 
-def _neutral_maps(R: int):
-    n = np.zeros((R * R, 3), np.float32)
-    n[:, 2] = 1
-    t = np.zeros((R * R, 3), np.float32)
-    t[:, 0] = 1
-    return n, t
+MAP_DEFAULTS = {"normal": (0.0, 0.0, 1.0), "tangent": (1.0, 0.0, 0.0), "roughness": (0.5, 0.5)}
+"""Values of the texels outside the mask (every other quantity is 0 there)."""
 
 
-MAX_NORMAL_ANGLE_DEG = 80.0
+def _full_map(name: str, width: int, dtype, R: int, valid, values) -> np.ndarray:
+    """An (R*R, width) map: ``values`` at the ``valid`` texels, :data:`MAP_DEFAULTS` (or 0) elsewhere."""
+    out = np.zeros((R * R, width), dtype)
+    if name in MAP_DEFAULTS:
+        out[:] = np.asarray(MAP_DEFAULTS[name], dtype)
+    out[valid] = values
+    return out
 
 
-def limit_normals(normal, tangent, max_angle_deg: float = MAX_NORMAL_ANGLE_DEG):
-    """Tilt normals more than ``max_angle_deg`` from +z back to that angle (same azimuth).
+@dataclass(eq=False)
+class Reconstruction:
+    """What :func:`run` gives: the maps (``svbrdf``, its ``meta`` holding the report), the report, and the
+    chunk sums the gating pictures are drawn from."""
 
-    A near-planar sample seen from above has no texel facing away from the
-    camera side; such fits come from lumitexels without usable signal.  The
-    tangent is re-orthogonalised.  Returns ``(normal, tangent, count)``.
-    """
-    n = np.asarray(normal, np.float32).copy()
-    t = np.asarray(tangent, np.float32).copy()
-    cz = np.cos(np.radians(max_angle_deg))
-    bad = n[:, 2] < cz
-    if bad.any():
-        xy = n[bad, :2]
-        r = np.linalg.norm(xy, axis=1, keepdims=True)
-        xy = np.where(r > 1e-6, xy / np.maximum(r, 1e-12), np.array([1.0, 0.0], np.float32))
-        sz = np.sqrt(1 - cz * cz)
-        n[bad] = np.concatenate([xy * sz, np.full((bad.sum(), 1), cz, np.float32)], axis=1)
-        tb = t[bad] - np.sum(t[bad] * n[bad], axis=1, keepdims=True) * n[bad]
-        norm = np.linalg.norm(tb, axis=1, keepdims=True)
-        fallback = np.cross(n[bad], np.array([0.0, 1.0, 0.0], np.float32))
-        tb = np.where(norm > 1e-6, tb / np.maximum(norm, 1e-12), fallback / np.linalg.norm(fallback, axis=1, keepdims=True))
-        t[bad] = tb
-    return n, t, int(bad.sum())
+    svbrdf: SVBRDF
+    report: dict
+    device: object
+    totals: ChunkTotals
+    n_experts: int
 
 
-def _zeroed(buffer, shape) -> np.ndarray:
-    """``buffer[:shape[0]]`` zero-filled (a float32 array of at least ``shape``), or a new zeroed array."""
-    if buffer is None:
-        return np.zeros(shape, np.float32)
-    if buffer.dtype != np.float32 or buffer.ndim != 2 or buffer.shape[0] < shape[0] or buffer.shape[1] != shape[1]:
-        raise ValueError(f"specular_out must be float32 of at least {shape}, got {buffer.dtype} {buffer.shape}")
-    view = buffer[: shape[0]]
-    view.fill(0)
-    return view
-
-
-class ChunkProcessor:
-    """Inference + GGX fit of one chunk of texels; the unit of work of every executor.
-
-    Holds an inference session (``net``) and the device rig, so an executor can
-    keep one per worker (a Ray actor, a thread) and feed it chunks.
-    """
-
-    def __init__(self, net, rig, patterns, n_experts: int, workers: int = 1, led_intensity_rgb=None,
-                 sparse: bool = True, refine: bool = False):
-        from .inference.sparse import plan_for, sparse_supported
-
-        self.net, self.rig, self.patterns = net, rig, np.asarray(patterns, np.float32)
-        self.refine = bool(refine)
-        self.n_experts, self.workers = int(n_experts), int(workers)
-        self.led_intensity_rgb = None if led_intensity_rgb is None else np.asarray(led_intensity_rgb, np.float32)
-        self.plan = None
-        if sparse and rig is not None and sparse_supported(net, rig.n_leds):
-            self.plan = plan_for(rig)
-
-    def infer(self, gray, positions_mm, specular_leds=None) -> dict:
-        """The network's outputs for one chunk, each row independent of the chunk's other rows.
-
-        ONNX Runtime's CPU matrix kernels give the same values for a row in any batch
-        of two or more rows, but a one-row product takes another kernel that rounds
-        differently in the last bit (which the fit can amplify).  A row alone in its
-        expert's batch, or alone in the chunk, is therefore computed again as a pair
-        with itself, so the maps do not depend on how the texels were chunked.
-        """
-        run = lambda g, p: self.net.run(g, positions_mm=p, chunk=max(len(g), 1), progress=False,
-                                        specular_leds=specular_leds)
-        out = run(gray, positions_mm)
-        e = out["expert"].astype(np.int64)
-        if e.size and (e.min() < 0 or e.max() >= self.n_experts):  # a broken graph: refuse before bincount
-            bad = int(e.min()) if e.min() < 0 else int(e.max())
-            raise InputError(f"the model's expert output holds index {bad}, outside 0..{self.n_experts - 1} "
-                             f"(n_experts of its card.json)", getattr(self.net, "path", None))
-        lone = np.flatnonzero(np.bincount(e, minlength=self.n_experts)[e] == 1) if e.size > 1 else np.arange(e.size)
-        if lone.size:
-            twice = np.repeat(lone, 2)
-            again = run(np.asarray(gray)[twice], None if positions_mm is None else np.asarray(positions_mm)[twice])
-            if np.array_equal(again["expert"][::2], out["expert"][lone]):  # same routing (always, for a sane graph)
-                for k, v in out.items():
-                    v[lone] = again[k][::2]
-        return out
-
-    def infer_sparse(self, gray, positions_mm, specular_out=None) -> tuple[dict, np.ndarray, dict]:
-        """The network's outputs with the specular lumitexel on the LEDs the fit reads (:mod:`.inference.sparse`).
-
-        Returns ``(outputs, sample, stats)``: ``outputs`` as :meth:`infer` (specular
-        0 outside each block's LED set), ``sample`` the rows evaluated on all LEDs
-        for the gating picture (the first texel of each expert in each block), and
-        ``stats`` (``leds``: summed LED-set sizes over blocks, ``blocks``,
-        ``full_rows``: texels recomputed on all LEDs).  ``specular_out``, a float32
-        array of at least (N, L), receives the specular lumitexels (its first N rows;
-        reusing one saves the page faults of a fresh 400 MB array per chunk).
-        """
-        from .inference.sparse import BLOCK, PROBE_STRIDE
-
-        plan = self.plan
-        gray = np.asarray(gray)
-        N = gray.shape[0]
-        pos = None if positions_mm is None else np.asarray(positions_mm)
-        take = lambda rows: None if pos is None else pos[rows]
-        probes = np.arange(0, N, PROBE_STRIDE)
-        coarse_peak = plan.coarse[np.argmax(self.infer(gray[probes], take(probes), plan.coarse)["specular"], axis=1)]
-        out = {"diffuse": np.empty((N, self.net.n_groups), np.float32),
-               "specular": _zeroed(specular_out, (N, plan.n_leds)),
-               "expert": np.empty(N, np.int64), "gate": np.empty(N, np.float32)}
-        redo, sample = [], []
-        stats = {"leds": 0, "blocks": 0, "full_rows": 0}
-        for b0 in range(0, N, BLOCK):
-            rows = np.arange(b0, min(b0 + BLOCK, N))
-            leds = plan.block_leds(coarse_peak[(probes >= b0) & (probes < rows[-1] + 1)])
-            # straight to the network: a block's rows are the same whatever the chunking, so a row alone in its
-            # expert's batch is alone in every run (the pair trick of infer() is needed only for chunk-wide calls)
-            res = self.net.run(gray[rows], positions_mm=take(rows), chunk=max(rows.size, 1), progress=False,
-                               specular_leds=leds)
-            for k in ("diffuse", "expert", "gate"):
-                out[k][rows] = res[k]
-            out["specular"][b0:rows[-1] + 1, leds] = res["specular"]
-            firsts = np.unique(res["expert"], return_index=True)[1]
-            sample.append(rows[firsts])
-            redo.append(rows[np.union1d(plan.misses(leds, res["specular"]), firsts)])
-            stats["leds"] += int(leds.size)
-            stats["blocks"] += 1
-        redo = np.concatenate(redo)
-        if redo.size:
-            full = self.infer(gray[redo], take(redo))["specular"]
-            out["specular"][redo] = full
-        stats["full_rows"] = int(redo.size)
-        return out, np.concatenate(sample), stats
-
-    def __call__(self, gray, positions_mm, rgb) -> dict:
-        """Inference and fit of one chunk: the result dict that :func:`reconstruct` assembles."""
-        return self.fit_stage(self.infer_stage(gray, positions_mm), positions_mm, rgb)
-
-    def pipelined(self, chunks):
-        """``self(*chunk)`` for each ``(gray, positions_mm, rgb)`` of ``chunks``, in order, overlapping the stages.
-
-        With ``workers > 1`` the fit of one chunk runs (its pool does the work; a
-        thread here waits on it) while this thread decodes the next chunk, so the
-        cores do not idle through the stages' serial parts: ~10 % less wall time at
-        1024² on the 2-core machine (docs/performance.md); the first chunk's fit, which
-        starts the pool, runs alone.  The results are those of
-        ``self(*chunk)`` exactly.  Two specular buffers alternate (one being fitted,
-        one being decoded).  With ``workers == 1`` the chunks run one after the other.
-        """
-        if self.workers <= 1:
-            yield from (self(*c) for c in chunks)
-            return
-        from concurrent.futures import ThreadPoolExecutor
-
-        buffers = [None, None]
-        pending = None
-        ex = ThreadPoolExecutor(1, thread_name_prefix="svbrdf-fit")
-        try:
-            for i, (gray, positions_mm, rgb) in enumerate(chunks):
-                slot = i % 2
-                if self.plan is not None:
-                    n = np.asarray(gray).shape[0]
-                    if buffers[slot] is None or buffers[slot].shape[0] < n:
-                        buffers[slot] = np.empty((n, self.plan.n_leds), np.float32)
-                inferred = self.infer_stage(gray, positions_mm, specular_out=buffers[slot])
-                if i == 0:  # the first fit starts the pool's workers: here, with no other thread running
-                    yield self.fit_stage(inferred, positions_mm, rgb)
-                    continue
-                if pending is not None:
-                    yield pending.result()
-                pending = ex.submit(self.fit_stage, inferred, positions_mm, rgb)
-            if pending is not None:
-                done, pending = pending, None
-                yield done.result()
-        finally:
-            if pending is not None:  # stopped early (an error, Ctrl-C): end the running fit now, then wait for it
-                if not pending.done():
-                    from .fitting import shutdown_pool
-
-                    shutdown_pool()  # its workers ignore SIGINT: without this a Ctrl-C would wait for the chunk
-                pending.exception()
-            ex.shutdown(wait=True)
-
-    def infer_stage(self, gray, positions_mm, specular_out=None) -> dict:
-        """The network's outputs for one chunk (sparse when the device allows it), for :meth:`fit_stage`."""
-        t0 = time.perf_counter()
-        if self.plan is not None:
-            out, sample, sparse_stats = self.infer_sparse(gray, positions_mm, specular_out)
-        else:
-            out, sample, sparse_stats = self.infer(gray, positions_mm), None, None
-        return {"out": out, "sample": sample, "sparse": sparse_stats, "seconds": time.perf_counter() - t0}
-
-    def fit_stage(self, inferred: dict, positions_mm, rgb) -> dict:
-        """GGX fit of one chunk decoded by :meth:`infer_stage`: the result dict of :meth:`__call__`."""
-        from .fitting import FitConfig, fit_lumitexels
-        from .fitting.refine import RefineConfig
-
-        out, sample, sparse_stats = inferred["out"], inferred["sample"], inferred["sparse"]
-        t1 = time.perf_counter()
-        e = out["expert"].astype(np.int64)
-        counts = np.bincount(e, minlength=self.n_experts)
-        # per-expert lumitexel sums for the gating picture: all texels, or the sample evaluated on all LEDs
-        picked = np.arange(e.size) if sample is None else np.sort(sample)
-        lum_counts = np.bincount(e[picked], minlength=self.n_experts)
-        lum_sum = np.zeros((self.n_experts, out["specular"].shape[1]), np.float64)
-        order = picked[np.argsort(e[picked], kind="stable")]
-        bounds = np.searchsorted(e[order], np.arange(self.n_experts + 1))
-        for k in range(self.n_experts):
-            rows = order[bounds[k]:bounds[k + 1]]
-            if rows.size:
-                lum_sum[k] = out["specular"][rows].sum(axis=0, dtype=np.float64)
-        config = FitConfig(candidates="coarse-window" if self.plan is not None else "all",  # the LEDs decoded
-                           refine=RefineConfig() if self.refine else None)
-        fit = fit_lumitexels(self.rig, positions_mm, out["diffuse"], out["specular"], rgb, self.patterns,
-                             workers=self.workers, led_intensity_rgb=self.led_intensity_rgb, config=config)
-        t2 = time.perf_counter()
-        cost = getattr(fit, "cost", None)
-        normal, tangent, n_clamped = limit_normals(fit.normal, fit.tangent)
-        status = getattr(fit, "status", None)
-        return {
-            "normal": normal, "tangent": tangent, "normals_clamped": n_clamped,
-            "status_counts": np.bincount(status, minlength=32)[:32] if status is not None else np.zeros(32, np.int64),
-            "roughness": np.stack([fit.ax, fit.ay], -1),
-            "rho_d": fit.rho_d_rgb, "rho_s": fit.rho_s_rgb,
-            "expert": e.astype(np.int32), "gate": out["gate"],
-            "cost": np.zeros(len(positions_mm), np.float32) if cost is None else cost,
-            "residual": np.stack([fit.residual_before, fit.residual_after], -1).astype(np.float32),
-            "refined": int(np.count_nonzero(fit.refined)),
-            "counts": counts, "lum_sum": lum_sum, "lum_counts": lum_counts,
-            "sparse": sparse_stats,
-            "timings": {"inference": inferred["seconds"], "fitting": t2 - t1},
-        }
-
-
-def reconstruct(
-    scan_dir,
-    model=None,
-    resolution: int = 1024,
-    patterns=None,
-    chunk: int = 8192,
-    workers: int = 2,
-    threads: int = 2,
-    sparse: bool = True,
-    progress: bool = True,
-    executor: str = "local",
-    address: str | None = None,
-    refine: bool = False,
-    _collect: dict | None = None,
-) -> SVBRDF:
+def reconstruct(scan_dir, model=None, config: ReconstructConfig | None = None, *, patterns=None,
+                progress: bool = True, executor: str = "local", address: str | None = None, **settings) -> SVBRDF:
     """Reconstruct the SVBRDF of a scan folder.
 
     Parameters
@@ -378,47 +179,53 @@ def reconstruct(
         A model package folder (``model.onnx`` + ``card.json``); default
         :func:`default_model_dir`.  Its device fingerprint and patterns hash must
         match the scan's.
-    resolution : int
-        Texels per side of the output maps.
+    config : ReconstructConfig or None
+        The settings (default ``ReconstructConfig()``); keyword ``settings`` (its field
+        names: ``resolution``, ``chunk``, ``workers``, ``threads``, ``sparse``, ``refine``,
+        ``fit``) replace single fields.  ``chunk`` is rounded down to a multiple of
+        :data:`CHUNK_QUANTUM`.  The maps do not depend on ``chunk``, ``workers``,
+        ``threads`` nor ``executor`` (byte-identical).  ``sparse`` decodes the network's
+        specular lumitexel only on the LEDs that a fit with restricted spread candidates
+        reads (:mod:`svbrdf_tool.inference.sparse`: 1.9-2.8x faster inference at 1024² on
+        lightstage-12288, the same accuracy within the run-to-run spread,
+        docs/performance.md); ``refine`` refines normal, tangent, roughness and RGB albedos
+        of each texel against its own measurements after the lumitexel fit
+        (:mod:`svbrdf_tool.fitting.refine`, docs/fitting.md).  Either way
+        ``maps/residual.exr`` holds the relative measurement residual before (R) and
+        after (G) it.
     patterns : path or None
         A patterns ``.npy`` whose hash must match the scan's and the model's.
-    chunk, workers, threads : int
-        Texels per chunk (rounded down to a multiple of :data:`CHUNK_QUANTUM`, at
-        least one), fitting processes, inference threads.  The maps do not depend
-        on any of them, nor on ``executor`` (byte-identical).
-    sparse : bool
-        Decode the network's specular lumitexel only on the LEDs that a fit with
-        restricted spread candidates reads (``FitConfig(candidates="coarse-window")``),
-        per block of 256 texels (:mod:`svbrdf_tool.inference.sparse`): 1.9-2.8x
-        faster inference at 1024² on lightstage-12288, the same accuracy within
-        the run-to-run spread (docs/performance.md).  False decodes every LED and
-        draws the fit's spread from all of them.
     executor : "local" or "ray"
         ``ray`` processes the chunks on Ray actors (:mod:`svbrdf_tool.dist`),
         connecting to ``address`` or starting a local instance.
-    refine : bool
-        After the lumitexel fit, refine normal, tangent, roughness and RGB albedos of each
-        texel against its own measurements (:mod:`svbrdf_tool.fitting.refine`, docs/fitting.md:
-        more accurate maps where the network's lumitexels are off, at the cost stated there).
-        Either way ``maps/residual.exr`` holds the relative measurement residual before (R)
-        and after (G) it.
 
     Returns
     -------
     SVBRDF
         Maps at ``resolution``; ``expert``/``gate`` set; ``meta`` holds a report.
     """
+    return run(scan_dir, model, config, patterns=patterns, progress=progress, executor=executor, address=address,
+               **settings).svbrdf
+
+
+def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patterns=None, progress: bool = True,
+        executor: str = "local", address: str | None = None, store_dir=None, resume: bool = False,
+        **settings) -> Reconstruction:
+    """:func:`reconstruct`, keeping the completed chunks in ``store_dir`` when given (:mod:`svbrdf_tool.chunkstore`).
+
+    With ``resume``, the chunks an earlier run of the same inputs and settings left in
+    ``store_dir`` are taken over and the run goes on from the next one; the maps are the
+    same bytes as an uninterrupted run's.  Chunks of other inputs or settings are removed
+    and the run starts from the first chunk (report.json says why, under ``warnings``).
+    """
     from .capture import ingest, load_scan
     from .inference import load_model
     from .physics import Rig
 
-    if not isinstance(resolution, (int, np.integer)) or not 8 <= resolution <= 8192:
-        raise InputError(f"resolution must be an integer in [8, 8192], got {resolution}")
-    if chunk < 1 or workers < 1 or threads < 1:
-        raise InputError("chunk, workers and threads must be >= 1")
-    cfg = ReconstructConfig(resolution=int(resolution), chunk=aligned_chunk(chunk), workers=int(workers),
-                            threads=int(threads), sparse=bool(sparse), refine=bool(refine),
-                            pipelined=executor == "local" and workers > 1)
+    cfg = _checked(replace(config, **settings) if config is not None else default_config(**settings))
+    if executor not in ("local", "ray"):
+        raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
+    cfg = replace(cfg, pipelined=executor == "local" and cfg.workers > 1)
     timer = Timer()
     t_all = time.perf_counter()
 
@@ -439,10 +246,7 @@ def reconstruct(
     R = cfg.resolution
     mask = np.asarray(meas.mask, bool)
     valid = np.flatnonzero(mask.ravel())
-    rgb = meas.rgb
-    positions = meas.positions_mm
-    if rgb.shape[0] == R * R:  # full grid given: keep the valid texels
-        rgb, positions = rgb[valid], positions[valid]
+    rows_of = (lambda sl: valid[sl]) if meas.rgb.shape[0] == R * R else (lambda sl: sl)  # full grid: valid rows
     n_valid = valid.size
     if n_valid == 0:
         raise InputError("no texel of the sample is seen by the camera", Path(scan_dir) / "scan.json")
@@ -450,143 +254,81 @@ def reconstruct(
     rig = Rig.from_device(device)
     patterns_arr = np.asarray(meas.patterns, np.float32)
     n_experts = int(net.card.get("n_experts", 1))
+    warnings = list(meas.warnings)
 
-    normal, tangent = _neutral_maps(R)
-    rough = np.full((R * R, 2), 0.5, np.float32)
-    rho_d = np.zeros((R * R, 3), np.float32)
-    rho_s = np.zeros((R * R, 3), np.float32)
-    expert = np.zeros(R * R, np.int32)
-    gate = np.zeros(R * R, np.float32)
-    cost = np.zeros(R * R, np.float32)
-    residual = np.zeros((R * R, 2), np.float32)
-    refined = 0
-    lum_sum = np.zeros((n_experts, device.n_leds), np.float64)
-    counts = np.zeros(n_experts, np.int64)
-    lum_counts = np.zeros(n_experts, np.int64)
-    sparse_stats = {"leds": 0, "blocks": 0, "full_rows": 0}
-    status_counts = np.zeros(32, np.int64)
-    normals_clamped = 0
+    if store_dir is None:
+        store = MemoryStore(n_valid, n_experts, device.n_leds)
+    else:
+        identity = run_identity(measurements_sha256=measurements_digest(meas.rgb, mask),
+                                model_sha256=net.card["onnx"]["sha256"], device_fingerprint=device.fingerprint,
+                                patterns_sha256=meas.patterns_sha256, settings=cfg.map_settings(), n_valid=n_valid,
+                                chunk=cfg.chunk)
+        if not resume and Path(store_dir).exists():
+            shutil.rmtree(store_dir)
+        store, note = DiskStore.open(store_dir, identity, n_valid, n_experts, device.n_leds)
+        if note:
+            warnings.append(note)
 
-    from .progress import Progress
+    slices = chunk_slices(n_valid, cfg.chunk)
+    todo = slices[store.done:]
 
-    gray = rgb.mean(axis=-1)
-    slices = [slice(s, min(s + cfg.chunk, n_valid)) for s in range(0, n_valid, cfg.chunk)]
+    def chunk_inputs(sl):
+        """``(gray, positions_mm, rgb)`` of one chunk, gathered when it is due (no copy of every valid texel)."""
+        rows = rows_of(sl)
+        rgb = meas.rgb[rows]
+        return rgb.mean(axis=-1), meas.positions_mm[rows], rgb
+
+    chunks = (chunk_inputs(sl) for sl in todo)
     if executor == "local":
         processor = ChunkProcessor(net, rig, patterns_arr, n_experts, workers=cfg.workers,
-                                   led_intensity_rgb=device.led_intensity, sparse=cfg.sparse, refine=cfg.refine)
-        results = processor.pipelined((gray[sl], positions[sl], rgb[sl]) for sl in slices)
-    elif executor == "ray":
+                                   led_intensity_rgb=device.led_intensity, sparse=cfg.sparse, refine=cfg.refine,
+                                   fit_config=cfg.fit)
+        results = processor.pipelined(chunks)
+    else:
         from .dist import run_chunks
 
-        chunks = ((gray[sl], positions[sl], rgb[sl]) for sl in slices)
         results = run_chunks(model_dir, device, patterns_arr, n_experts, chunks, address=address, threads=1,
-                             sparse=cfg.sparse, refine=cfg.refine)
-    else:
-        raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
-    with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar, contextlib.closing(results):
-        for sl, res in zip(slices, results):
-            idx = valid[sl]
-            for k, v in res["timings"].items():
-                timer.add(k, v)
-            normal[idx] = res["normal"]
-            tangent[idx] = res["tangent"]
-            rough[idx] = res["roughness"]
-            rho_d[idx] = res["rho_d"]
-            rho_s[idx] = res["rho_s"]
-            expert[idx] = res["expert"]
-            gate[idx] = res["gate"]
-            cost[idx] = res["cost"]
-            residual[idx] = res["residual"]
-            refined += res["refined"]
-            counts += res["counts"]
-            lum_sum += res["lum_sum"]
-            lum_counts += res["lum_counts"]
-            for k, v in (res.get("sparse") or {}).items():
-                sparse_stats[k] += v
-            status_counts += res["status_counts"]
-            normals_clamped += res["normals_clamped"]
-            bar.update(idx.size)
+                             sparse=cfg.sparse, refine=cfg.refine, fit_config=cfg.fit)
+    first = store.done
+    try:
+        with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar, contextlib.closing(results):
+            bar.update(sum(sl.stop - sl.start for sl in slices[:first]))
+            for i, (sl, res) in enumerate(zip(todo, results), start=first):
+                store.write(i, sl.start, res)
+                bar.update(sl.stop - sl.start)
+    finally:
+        store.close()
+    meas.rgb = None  # the measurements are all fitted: their memory goes before the maps are assembled
+    totals = store.totals
+    for k, v in totals.timings.items():  # every chunk's, the taken-over ones' included
+        timer.add(k, v)
 
+    t0 = time.perf_counter()
+    valid_maps = {f.name: store.read(f.name) for f in TEXEL_FIELDS}
+    full = {f.name: _full_map(f.name, f.width, f.dtype, R, valid, valid_maps[f.name]) for f in TEXEL_FIELDS}
     shape3 = (R, R, 3)
-    svbrdf = SVBRDF(
-        diffuse_albedo=rho_d.reshape(shape3),
-        specular_albedo=rho_s.reshape(shape3),
-        normal=normal.reshape(shape3),
-        tangent=tangent.reshape(shape3),
-        roughness=rough.reshape(R, R, 2),
+    svbrdf = ReconstructedSVBRDF(
+        diffuse_albedo=full["rho_d"].reshape(shape3),
+        specular_albedo=full["rho_s"].reshape(shape3),
+        normal=full["normal"].reshape(shape3),
+        tangent=full["tangent"].reshape(shape3),
+        roughness=full["roughness"].reshape(R, R, 2),
         mask=mask,
-        expert=expert.reshape(R, R),
-        gate=gate.reshape(R, R),
+        expert=full["expert"].reshape(R, R),
+        gate=full["gate"].reshape(R, R),
         sample_size_mm=np.asarray(device.sample_size_mm, float),
-        residual=residual.reshape(R, R, 2),
+        residual=full["residual"].reshape(R, R, 2),
         sources=tuple(reconstruction_inputs(scan_dir, model_dir, patterns)),
     )
+    timer.add("assemble", time.perf_counter() - t0)
     timer.add("total", time.perf_counter() - t_all)
-    m = mask
-    report = {
-        "format": "svbrdf-tool/report",
-        "version": 1,
-        "svbrdf_tool_version": __version__,
-        "inputs": {
-            "scan": str(Path(scan_dir).resolve()),
-            "device": device.name,
-            "device_fingerprint": device.fingerprint,
-            "patterns_sha256": meas.patterns_sha256,
-            "n_patterns": int(patterns_arr.shape[0]),
-        },
-        "model": {"path": str(model_dir.resolve()), **{k: net.card.get(k) for k in ("name", "n_experts", "n_patterns", "seed")}},
-        "config": cfg.__dict__,
-        "timings_s": timer.stages,
-        "statistics": {
-            "texels": R * R,
-            "valid_texels": int(n_valid),
-            "texels_per_expert": counts.tolist(),
-            "gate_mean": float(gate.reshape(R, R)[m].mean()),
-            "roughness_median": [float(np.median(rough[valid, 0])), float(np.median(rough[valid, 1]))],
-            "diffuse_albedo_mean": rho_d[valid].mean(0).round(5).tolist(),
-            "specular_albedo_mean": rho_s[valid].mean(0).round(5).tolist(),
-            "fit_cost_median": float(np.median(cost[valid])),
-            "fit_status": _status_summary(status_counts),
-            "normals_clamped": int(normals_clamped),
-            "measurement_residual": _residual_summary(residual[valid], refined, cfg.refine),
-            "sparse_inference": None if not sparse_stats["blocks"] else {
-                "mean_leds_per_block": round(sparse_stats["leds"] / sparse_stats["blocks"], 1),
-                "texels_on_all_leds": int(sparse_stats["full_rows"]),
-            },
-        },
-        "warnings": list(getattr(meas, "warnings", []))
-        + ([f"{normals_clamped} fitted normals were more than {MAX_NORMAL_ANGLE_DEG:g} degrees from +z and were "
-            f"limited to it"] if normals_clamped else []),
-        "machine": {"python": platform.python_version(), "cpu_count": os.cpu_count()},
-    }
+    flat = {k: (v[:, 0] if v.shape[1] == 1 else v) for k, v in valid_maps.items()}
+    report = build_report(scan_dir=scan_dir, device=device, meas=meas, net=net, model_dir=model_dir,
+                          config=cfg.report(), timings=timer.stages, totals=totals, valid_maps=flat, resolution=R,
+                          warnings=warnings,
+                          resume={"chunks_taken_over": first, "chunks": len(slices)} if first else None)
     svbrdf.meta = {"report": report}
-    if _collect is not None:
-        _collect.update(device=device, lum_sum=lum_sum, counts=counts, lum_counts=lum_counts, n_experts=n_experts)
-    return svbrdf
-
-
-def _residual_summary(residual, refined: int, refine: bool) -> dict:
-    """Median and p90 of the relative measurement residual before and after the refinement (report.json):
-    where the maps do not explain the photographs."""
-    stat = lambda r: {"median": round(float(np.median(r)), 5), "p90": round(float(np.percentile(r, 90)), 5)}
-    out = {"definition": "|m - m(maps)| / |m| per texel over all patterns and channels", "refined": bool(refine),
-           "before": stat(residual[:, 0]) if residual.size else None,
-           "after": stat(residual[:, 1]) if residual.size else None}
-    if refine:
-        out["refined_texels"] = int(refined)
-    return out
-
-
-def _status_summary(status_counts) -> dict:
-    """Texels per fit status flag (svbrdf_tool.fitting: NO_DIFFUSE, NO_SPECULAR, ...)."""
-    from . import fitting
-
-    out = {}
-    for name in ("NO_DIFFUSE", "NO_SPECULAR", "INIT_FALLBACK", "NOT_CONVERGED", "NO_SIGNAL"):
-        bit = getattr(fitting.fit, name, None)
-        if bit is not None:
-            out[name.lower()] = int(sum(c for v, c in enumerate(status_counts) if v & bit))
-    return out
+    return Reconstruction(svbrdf=svbrdf, report=report, device=device, totals=totals, n_experts=n_experts)
 
 
 def reconstruction_inputs(scan_dir, model=None, patterns=None) -> list[tuple[str, str]]:
@@ -604,7 +346,59 @@ def reconstruction_inputs(scan_dir, model=None, patterns=None) -> list[tuple[str
                                                                path_input("patterns file", patterns)]
 
 
-def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True, overwrite: bool = False, **kwargs) -> Path:
+CHUNKS_DIR = "chunks"
+"""The subfolder of the output's temp folder that holds the completed chunks (:mod:`svbrdf_tool.chunkstore`);
+kept for ``resume`` when a run is interrupted (:mod:`svbrdf_tool.outdir`), never part of the output."""
+
+OUTPUT_BYTES_PER_TEXEL = 160
+"""An upper bound of the output folder's bytes per texel: the EXR maps uncompressed (20 float32 channels,
+80 bytes), the mask and previews (16), the glTF/USD textures (at most 64 at the texture size of the maps)."""
+FIXED_OUTPUT_BYTES = 256 << 10
+"""Besides the per-texel figure: report.json, svbrdf.json, report.html, the gating pictures' legends and the
+file system's own use (a 16² output without materials is about 150 kB)."""
+
+
+def _viewer_bytes() -> int:
+    """The 3D view's files the page copies beside a reconstruction with materials (three.js, ~0.8 MB)."""
+    folder = Path(__file__).resolve().parent / "outputs" / "viewer"
+    return sum(p.stat().st_size for p in folder.iterdir() if p.is_file())
+
+
+def disk_needed(resolution: int, materials: bool = True) -> int:
+    """Bytes of temporary and output space a reconstruction at ``resolution`` needs at most (the chunk store of
+    every texel and the output folder, uncompressed), before it starts.
+
+    >>> round(disk_needed(1024) / 2**20), round(disk_needed(8192) / 2**30, 1)
+    (237, 14.8)
+    """
+    per_texel = TEXEL_BYTES + OUTPUT_BYTES_PER_TEXEL - (0 if materials else 64)
+    return int(resolution) ** 2 * per_texel + FIXED_OUTPUT_BYTES + (_viewer_bytes() if materials else 0)
+
+
+def check_disk(folder: Path, resolution: int, materials: bool = True, held: int = 0) -> None:
+    """Refuse (one-line :class:`~svbrdf_tool.errors.OutputError`) when the file system of ``folder`` has less free
+    space than :func:`disk_needed` less ``held`` bytes already there (the chunks a resumed run takes over)."""
+    from .errors import OutputError
+
+    try:
+        st = os.statvfs(folder)
+    except OSError:
+        return  # no figure to check against: the writes themselves report a full disk
+    free = st.f_bavail * st.f_frsize
+    need = max(disk_needed(resolution, materials) - held, 0)
+    if need > free:
+        raise OutputError(f"no space left on device: a {resolution}x{resolution} reconstruction needs up to {need / 2**30:.2f} GiB of "
+                          f"temporary and output space here, the file system has {free / 2**30:.2f} GiB free; "
+                          f"free some space or choose another output folder", folder.parent)
+
+
+def _tree_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in Path(folder).rglob("*") if p.is_file()) if Path(folder).is_dir() else 0
+
+
+def reconstruct_to_folder(scan_dir, out_dir, model=None, config: ReconstructConfig | None = None, *,
+                          materials: bool = True, overwrite: bool = False, resume: bool = False,
+                          texture_size: int | None = DEFAULT_TEXTURE_SIZE, **kwargs) -> Path:
     """Run :func:`reconstruct` and write the whole output folder atomically.
 
     Writes ``maps/``, ``previews/``, ``viz/`` (gating pictures), ``material.gltf``
@@ -613,32 +407,43 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True,
     Returns the output folder.  ``out_dir`` must not be, contain or lie inside the
     scan, the model or the patterns file, and ``overwrite`` never replaces a scan,
     model or device folder (:mod:`svbrdf_tool.safety`).
+
+    The disk space the run needs (:func:`disk_needed`) is checked before any work.  The
+    completed chunks are kept in the temp folder (:data:`CHUNKS_DIR`); a run that is
+    interrupted (Ctrl-C, SIGTERM, killed) leaves them for the next call with ``resume``,
+    which continues from them: the same maps, byte for byte, as an uninterrupted run.
+    The glTF/USD textures have at most ``texture_size`` texels per side (:func:`write_materials`).
+    ``kwargs`` are :func:`reconstruct`'s (``patterns``, ``progress``, ``executor``,
+    ``address`` and :class:`ReconstructConfig` fields).
     """
     from .outdir import atomic_output_dir, write_json
     from .outputs.report_html import write_report_html
     from .viz import write_gating_pictures, write_residual_picture
 
-    collect: dict = {}
     inputs = reconstruction_inputs(scan_dir, model, kwargs.get("patterns"))
-    with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs) as tmp:
-        svbrdf = reconstruct(scan_dir, model=model, _collect=collect, **kwargs)
-        report = svbrdf.meta.pop("report")
+    run_kwargs = {k: kwargs.pop(k) for k in ("patterns", "progress", "executor", "address") if k in kwargs}
+    cfg = _checked(replace(config, **kwargs) if config is not None else default_config(**kwargs))
+    with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs, keep=CHUNKS_DIR, resume=resume) as tmp:
+        store_dir = tmp / CHUNKS_DIR
+        check_disk(tmp, cfg.resolution, materials, held=_tree_bytes(store_dir))
+        rec = run(scan_dir, model, cfg, store_dir=store_dir, resume=resume, **run_kwargs)
+        svbrdf, report = rec.svbrdf, rec.report
         svbrdf.meta = {"device_fingerprint": report["inputs"]["device_fingerprint"], "source": "reconstruct"}
         t0 = time.perf_counter()
         svbrdf.save(tmp)
         report["timings_s"]["write_maps"] = round(time.perf_counter() - t0, 4)
         t0 = time.perf_counter()
-        write_gating_pictures(
-            tmp / "viz", collect["device"], svbrdf.expert, svbrdf.gate, svbrdf.mask,
-            collect["n_experts"], collect["lum_sum"], collect["counts"], collect["lum_counts"],
-        )
-        if svbrdf.residual is not None:
-            write_residual_picture(tmp / "viz" / "residual.png", svbrdf.residual, svbrdf.mask)
+        t = rec.totals
+        write_gating_pictures(tmp / "viz", rec.device, svbrdf.expert, svbrdf.gate, svbrdf.mask, rec.n_experts,
+                              t.lum_sum, t.counts, t.lum_counts)
+        write_residual_picture(tmp / "viz" / "residual.png", svbrdf.residual, svbrdf.mask)
         report["timings_s"]["write_viz"] = round(time.perf_counter() - t0, 4)
         if materials:
             t0 = time.perf_counter()
-            report["materials"] = write_materials(svbrdf, tmp)
+            report["materials"] = write_materials(svbrdf, tmp, texture_size)
+            report["material_texture_size"] = reduced_size(svbrdf.resolution, texture_size)
             report["timings_s"]["write_materials"] = round(time.perf_counter() - t0, 4)
+        shutil.rmtree(store_dir, ignore_errors=True)  # the maps are written: the chunks are no part of the output
         t0 = time.perf_counter()
         write_report_html(tmp, report, svbrdf=svbrdf, scan_dir=scan_dir, pending=("report.json",))
         report["timings_s"]["write_report_html"] = round(time.perf_counter() - t0, 4)
@@ -647,11 +452,22 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, materials: bool = True,
     return Path(out_dir)
 
 
-def write_materials(svbrdf: SVBRDF, directory: Path) -> list[str]:
-    """glTF and USD materials of ``svbrdf`` into ``directory``; returns the files written."""
+def reduced_size(resolution: int, texture_size: int | None) -> int:
+    """Texels per side of the material textures of maps at ``resolution``."""
+    return -(-int(resolution) // material_factor(resolution, texture_size))
+
+
+def write_materials(svbrdf: SVBRDF, directory: Path, texture_size: int | None = DEFAULT_TEXTURE_SIZE) -> list[str]:
+    """glTF and USD materials of ``svbrdf`` into ``directory``; returns the files written.
+
+    Their textures have at most ``texture_size`` texels per side (None: the maps' resolution;
+    :func:`svbrdf_tool.outputs.textures.reduced`); the maps folder keeps the full resolution.
+    """
     from .outputs.gltf import write_gltf
+    from .outputs.textures import reduced
     from .outputs.usd import write_usd
 
+    svbrdf = reduced(svbrdf, texture_size)
     written = []
     written.append(str(write_gltf(svbrdf, Path(directory) / "material.gltf")))
     written.append(str(write_usd(svbrdf, Path(directory) / "material.usda")))

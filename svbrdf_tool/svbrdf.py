@@ -88,8 +88,9 @@ class SVBRDF:
     def save(self, directory: str | os.PathLike, previews: bool = True) -> Path:
         """Write the maps folder (``maps/``, ``previews/``, ``svbrdf.json``) into ``directory``.
 
-        Maps returned by :func:`svbrdf_tool.reconstruct.reconstruct` (``meta`` holds its
-        report) also get ``report.html`` (:mod:`svbrdf_tool.outputs.report_html`).
+        Maps returned by :func:`svbrdf_tool.reconstruct.reconstruct` are a
+        :class:`~svbrdf_tool.report.ReconstructedSVBRDF`, whose ``save`` also writes
+        ``report.html`` (:mod:`svbrdf_tool.outputs.report_html`).
 
         Refused (:class:`~svbrdf_tool.errors.OutputError`, nothing written) when
         ``directory`` is, contains or lies inside one of :attr:`sources`, or holds a
@@ -125,10 +126,6 @@ class SVBRDF:
             **{k: v for k, v in self.meta.items() if k not in ("format", "version", "resolution", "sample_size_mm")},
         }
         (d / "svbrdf.json").write_text(json.dumps(doc, indent=1) + "\n")
-        if isinstance(self.meta.get("report"), dict):  # maps from reconstruct(): its page too
-            from .outputs.report_html import write_report_html
-
-            write_report_html(d, self.meta["report"], svbrdf=self)
         return d
 
     def write_previews(self, directory: str | os.PathLike) -> None:

@@ -31,7 +31,7 @@ def chunks(tiny_model_dir, mini_scan_dir):
 
 
 def _processor(chunks, workers):
-    from svbrdf_tool.reconstruct import ChunkProcessor
+    from svbrdf_tool.chunks import ChunkProcessor
 
     net, rig, patterns, led_rgb, _ = chunks
     return ChunkProcessor(net, rig, patterns, net.n_experts, workers=workers, led_intensity_rgb=led_rgb)
@@ -47,8 +47,8 @@ def test_pipelined_results_equal_the_chunk_by_chunk_results(chunks):
     for a, b in zip(plain, piped):
         for k in ("normal", "tangent", "roughness", "rho_d", "rho_s", "expert", "gate", "cost", "counts",
                   "lum_sum", "lum_counts", "status_counts"):
-            assert np.array_equal(a[k], b[k]), k
-        assert a["sparse"] == b["sparse"]
+            assert np.array_equal(getattr(a, k), getattr(b, k)), k
+        assert a.sparse == b.sparse and a.sparse is not None
 
 
 def test_a_buffer_is_not_overwritten_while_its_fit_reads_it(chunks, monkeypatch):
@@ -59,7 +59,7 @@ def test_a_buffer_is_not_overwritten_while_its_fit_reads_it(chunks, monkeypatch)
     changed = []
 
     def slow_fit(inferred, positions_mm, rgb):
-        spec = inferred["out"]["specular"]
+        spec = inferred.outputs["specular"]
         before = spec.copy()
         time.sleep(0.3)  # the next chunk is decoded meanwhile
         res = plain(inferred, positions_mm, rgb)
@@ -75,7 +75,7 @@ def test_pipelined_with_one_worker_runs_the_chunks_in_turn(chunks):
     proc = _processor(chunks, workers=1)
     parts = chunks[-1][:2]
     piped = list(proc.pipelined(parts))
-    assert [r["normal"].shape[0] for r in piped] == [c[0].shape[0] for c in parts]
+    assert [len(r) for r in piped] == [c[0].shape[0] for c in parts]
 
 
 def test_an_error_in_a_fit_reaches_the_caller_and_stops_the_pipeline(chunks):

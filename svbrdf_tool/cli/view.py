@@ -20,7 +20,8 @@ def command(out_dir, port, no_browser):
     import threading
     import webbrowser
 
-    from ..outputs.report_viewer import make_server, page_of
+    from ..outputs.report_html import page_of
+    from ..outputs.report_viewer import make_server
 
     page = page_of(out_dir)
     server = make_server(out_dir, port)

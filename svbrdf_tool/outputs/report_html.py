@@ -25,6 +25,11 @@ from urllib.parse import quote
 
 import numpy as np
 
+from ..compare import error_statistics, resample_to, texel_errors
+from ..errors import SvbrdfError
+from ..io.images import read_image, srgb_encode, write_png8
+from ..svbrdf import SVBRDF
+from ..viz import _colormap as colormap
 from .report_viewer import viewer_section
 
 REPORT_FILE = "report.html"
@@ -156,8 +161,6 @@ def _resize(values: np.ndarray, size: int) -> np.ndarray:
 
 def write_error_png(path, values: np.ndarray, vmax: float) -> Path:
     """A colour-mapped (R, R) map (NaN: no value, dark grey) with a vertical colour bar 0..``vmax`` at its right."""
-    from ..io.images import write_png8
-    from ..viz import _colormap as colormap
 
     img = _resize(np.asarray(values, np.float64), ERROR_MAP_SIZE)
     h = img.shape[0]
@@ -254,9 +257,6 @@ def _previews_section(folder: Path) -> str:
 
 def _ground_truth_section(folder: Path, recon, scan_dir) -> str:
     """Ground-truth previews, reconstruction and error maps, and compare's statistics; "" without gt/."""
-    from ..compare import error_statistics, resample_to, texel_errors
-    from ..errors import SvbrdfError
-    from ..svbrdf import SVBRDF
 
     if scan_dir is None or not (Path(scan_dir) / "gt" / "maps").is_dir():
         return ""
@@ -318,7 +318,6 @@ def _gating_section(folder: Path) -> str:
         counts, pal = info["texels_per_expert"], info["palette_linear_rgb"]
     except (OSError, ValueError, KeyError, TypeError):
         return "\n".join(out)
-    from ..io.images import srgb_encode
 
     total = sum(counts) or 1
     rows = []
@@ -336,7 +335,6 @@ def _residual_section(folder: Path) -> str:
     if (folder / "viz" / "residual.png").is_file():
         fig = _figure("viz/residual.png", "measurement residual", "pic")
     elif (folder / "maps" / "residual.exr").is_file():
-        from ..io.images import read_image
 
         res = read_image(folder / "maps" / "residual.exr")
         values = np.sqrt(np.mean(np.square(res[..., :3]), -1)) if res.ndim == 3 else res
@@ -403,3 +401,20 @@ def write_batch_summary_html(out_root, items) -> Path:
             "<a href=\"batch-summary.json\">batch-summary.json</a>.</p>",
             _table(rows, ("", "scan", "status", "seconds", "report", "error"))]
     return _write_text(root / BATCH_SUMMARY_FILE, _page("svbrdf-tool batch", body))
+
+
+# ---------------------------------------------------------------- svbrdf-tool view
+def page_of(folder) -> str:
+    """The page ``svbrdf-tool view`` opens in ``folder``: ``report.html`` of a reconstruction,
+    else ``batch-summary.html`` of a batch's output root; a one-line error otherwise."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise SvbrdfError(f"{folder}: no such folder")
+    if not folder.is_dir():
+        raise SvbrdfError(f"{folder}: not a folder (give a reconstruction folder, which holds {REPORT_FILE})")
+    for page in (REPORT_FILE, BATCH_SUMMARY_FILE):
+        if (folder / page).is_file():
+            return page
+    if (folder / "report.json").is_file():
+        raise SvbrdfError(f"{folder}: a reconstruction without {REPORT_FILE} (an older svbrdf-tool's): reconstruct it again")
+    raise SvbrdfError(f"{folder}: not a reconstruction folder (no {REPORT_FILE}; svbrdf-tool reconstruct writes one)")

@@ -107,24 +107,6 @@ exposure in stops.</p>
 
 
 # ---------------------------------------------------------------- svbrdf-tool view
-def page_of(folder) -> str:
-    """The page ``svbrdf-tool view`` opens in ``folder``: ``report.html`` of a reconstruction,
-    else ``batch-summary.html`` of a batch's output root; a one-line error otherwise."""
-    from .report_html import BATCH_SUMMARY_FILE, REPORT_FILE
-
-    folder = Path(folder)
-    if not folder.exists():
-        raise SvbrdfError(f"{folder}: no such folder")
-    if not folder.is_dir():
-        raise SvbrdfError(f"{folder}: not a folder (give a reconstruction folder, which holds {REPORT_FILE})")
-    for page in (REPORT_FILE, BATCH_SUMMARY_FILE):
-        if (folder / page).is_file():
-            return page
-    if (folder / "report.json").is_file():
-        raise SvbrdfError(f"{folder}: a reconstruction without {REPORT_FILE} (an older svbrdf-tool's): reconstruct it again")
-    raise SvbrdfError(f"{folder}: not a reconstruction folder (no {REPORT_FILE}; svbrdf-tool reconstruct writes one)")
-
-
 def make_server(folder, port: int = 0):
     """An HTTP server of ``folder``'s files on 127.0.0.1 (``port`` 0: a free one), not yet serving.
 

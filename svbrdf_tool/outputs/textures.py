@@ -367,3 +367,76 @@ def decode_textures(base_color, metallic_roughness, normal, anisotropy, specular
     r = np.asarray(metallic_roughness, np.float64)[..., 1] / Q16
     a_min, a_max = alphas_from_anisotropy(r, an[..., 2])
     return {"rho_d": rho_d, "rho_s": rho_s, "n": n, "direction": direction, "a_min": a_min, "a_max": a_max}
+
+
+# ---------------------------------------------------------------- material texture size
+DEFAULT_TEXTURE_SIZE = 2048
+"""Largest side of the glTF/USD material textures by default (``reconstruct --texture-size``); larger maps are
+reduced for the materials only (docs/materials.md, "Texture size"): WebGL 2 guarantees three.js textures of
+2048 texels per side (its minimum ``MAX_TEXTURE_SIZE``), AR Quick Look's USDZ guidance is 2048 as well, and
+the maps folder keeps the full resolution for tools that take more (Blender, usdview)."""
+
+
+def material_factor(resolution: int, texture_size: int | None) -> int:
+    """The integer reduction of ``resolution`` texels per side to at most ``texture_size`` (1: none).
+
+    >>> material_factor(1024, 2048), material_factor(4096, 2048), material_factor(8192, 2048), material_factor(3000, 2048)
+    (1, 2, 4, 2)
+    """
+    if texture_size is None or resolution <= texture_size:
+        return 1
+    return -(-int(resolution) // int(texture_size))
+
+
+def reduced(svbrdf, texture_size: int | None):
+    """``svbrdf`` with at most ``texture_size`` texels per side for the material textures (the same object when
+    it is no larger).
+
+    Blocks of ``f x f`` texels (:func:`material_factor`; the last row and column of blocks may be
+    cut short) become one: the mean of their valid texels' albedos and alphas, their mean
+    normal renormalised, their tangents' mean (each turned to the side of the block's first
+    valid tangent: t and -t are the same frame) made orthogonal to it; a block with no valid
+    texel is masked out.  Expert, gate and residual maps are not carried.  Works one row of
+    blocks at a time (memory: ``f`` rows of the maps in float64).
+    """
+    from dataclasses import replace
+
+    R = svbrdf.resolution
+    f = material_factor(R, texture_size)
+    if f == 1:
+        return svbrdf
+    r = -(-R // f)
+    pad = r * f - R
+    out = {k: np.empty((r, r, c), np.float32) for k, c in (("rho_d", 3), ("rho_s", 3), ("n", 3), ("t", 3), ("alpha", 2))}
+    valid = np.empty((r, r), bool)
+    ez, ex = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    for i in range(r):
+        rows = slice(i * f, min((i + 1) * f, R))
+        h = rows.stop - rows.start
+
+        def blocks(a):
+            a = np.asarray(a[rows], np.float64)
+            a = np.pad(a, ((0, f - h), (0, pad)) + ((0, 0),) * (a.ndim - 2))
+            return a.reshape(f, r, f, *a.shape[2:]).swapaxes(0, 1).reshape(r, f * f, *a.shape[2:])
+
+        w = blocks(svbrdf.mask)  # (r, f*f)
+        count = w.sum(axis=1)
+        ok = count > 0
+        mean = lambda a: (blocks(a) * w[..., None]).sum(axis=1) / np.maximum(count, 1)[:, None]
+        n = _unit(mean(svbrdf.normal))
+        tb = blocks(svbrdf.tangent)
+        ref = tb[np.arange(r), np.argmax(w > 0, axis=1)]
+        sign = np.where(np.einsum("bkc,bc->bk", tb, ref) < 0, -1.0, 1.0)
+        t = (tb * (sign * w)[..., None]).sum(axis=1)
+        t = t - np.sum(t * n, axis=-1, keepdims=True) * n
+        tl = np.linalg.norm(t, axis=-1, keepdims=True)
+        t = np.where(tl > 1e-6, t / np.maximum(tl, 1e-30), _unit(np.cross(n, np.array([0.0, 1.0, 0.0]))))
+        v = ok[:, None]
+        out["rho_d"][i] = np.where(v, mean(svbrdf.diffuse_albedo), 0.0)
+        out["rho_s"][i] = np.where(v, mean(svbrdf.specular_albedo), 0.0)
+        out["n"][i] = np.where(v, n, ez)
+        out["t"][i] = np.where(v, t, ex)
+        out["alpha"][i] = np.where(v, mean(svbrdf.roughness), 0.5)
+        valid[i] = ok
+    return replace(svbrdf, diffuse_albedo=out["rho_d"], specular_albedo=out["rho_s"], normal=out["n"],
+                   tangent=out["t"], roughness=out["alpha"], mask=valid, expert=None, gate=None, residual=None)

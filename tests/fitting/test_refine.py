@@ -17,7 +17,7 @@ from svbrdf_tool.fitting.refine import (PatternGroupTable, RefineConfig, _lit_su
                                         refine_texels)
 from svbrdf_tool.fitting.synthetic import angle_deg, render, render_rgb
 from svbrdf_tool.physics.sampling import random_materials
-from svbrdf_tool.physics import view_direction
+from svbrdf_tool.physics import orthogonal_tangent, view_direction
 
 N = 128
 
@@ -44,13 +44,10 @@ def scene(rig64, patterns):
 
 def _perturbed(p, deg: float, factor: float, seed: int = 3):
     rng = np.random.default_rng(seed)
-    axis = rng.normal(size=(N, 3))
-    axis -= np.sum(axis * p["normal"], 1, keepdims=True) * p["normal"]
-    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    axis = orthogonal_tangent(rng.normal(size=(N, 3)), p["normal"])
     a = np.radians(deg)
     n0 = np.cos(a) * p["normal"] + np.sin(a) * axis
-    t0 = p["tangent"] - np.sum(p["tangent"] * n0, 1, keepdims=True) * n0
-    t0 /= np.linalg.norm(t0, axis=1, keepdims=True)
+    t0 = orthogonal_tangent(p["tangent"], n0)
     return n0, t0, np.clip(p["ax"] * factor, 0.006, 0.503), np.clip(p["ay"] / factor, 0.006, 0.503)
 
 

@@ -315,7 +315,7 @@ def test_view_says_when_there_is_no_browser(tmp_path):
 
 
 def test_view_of_a_batch_root_opens_its_summary(tmp_path):
-    from svbrdf_tool.outputs.report_viewer import page_of
+    from svbrdf_tool.outputs.report_html import page_of
 
     (tmp_path / BATCH_SUMMARY_FILE).write_text("<!DOCTYPE html>")
     assert page_of(tmp_path) == BATCH_SUMMARY_FILE and page_of(_page_folder(tmp_path)) == REPORT_FILE

@@ -354,7 +354,7 @@ def test_device_save_that_fails_leaves_nothing(tmp_path, monkeypatch):
 
     import numpy as np
 
-    import svbrdf_tool.io.images as images
+    import svbrdf_tool.device.model as device_model
     from svbrdf_tool.device import load_device
 
     mini = load_device("builtin:lightstage-mini")
@@ -363,7 +363,7 @@ def test_device_save_that_fails_leaves_nothing(tmp_path, monkeypatch):
     def full(path, *a, **k):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-    monkeypatch.setattr(images, "write_exr", full)
+    monkeypatch.setattr(device_model, "write_exr", full)  # the name Device.save calls
     (tmp_path / "rig").mkdir()
     with pytest.raises(OutputError, match="No space left on device"):
         dev.save(tmp_path / "rig" / "device.json")

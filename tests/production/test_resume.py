@@ -1,0 +1,190 @@
+"""Resumed reconstructions (docs/production.md, "Resuming a reconstruction"): a run killed after some chunks goes
+on from them with ``--resume`` and gives the same bytes as an uninterrupted run; the disk is checked first.
+
+The killed runs are real subprocesses: SIGKILL (nothing can clean up: the out-of-memory killer, a power cut)
+and Ctrl-C (SIGINT to the process group), each sent once the run's ``progress.npz`` says that
+:data:`KILL_AFTER` chunks are stored.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ._util import assert_one_line, leftovers, maps_digest, run_cli, tree_digest
+
+RES = 48
+"""The mini scan's whole texture: 2,304 texels, nine chunks of :data:`CHUNK`."""
+CHUNK = 256
+KILL_AFTER = 2
+
+
+def _args(scan, model, out, *extra):
+    return ["reconstruct", scan, "-o", out, "--model", model, "--resolution", RES, "--chunk", CHUNK,
+            "--workers", 1, "-q", *extra]
+
+
+def _done(out: Path) -> int:
+    """Chunks the run writing ``out`` has stored so far (0 while it has none)."""
+    best = 0
+    for tmp in out.parent.glob(f".{out.name}.tmp-*"):
+        try:
+            with np.load(tmp / "chunks" / "progress.npz") as z:
+                best = max(best, int(z["done"]))
+        except (OSError, KeyError, ValueError):
+            pass
+    return best
+
+
+def _stop_after_chunks(args, out: Path, sig: int, timeout: float = 600) -> tuple[int, str]:
+    """Run ``svbrdf-tool ARGS``; send ``sig`` to its process group once :data:`KILL_AFTER` chunks are stored."""
+    code = "import sys; from svbrdf_tool.cli import main; main(sys.argv[1:])"
+    proc = subprocess.Popen([sys.executable, "-c", code, *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        t0 = time.monotonic()
+        while _done(out) < KILL_AFTER:
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() - t0 < timeout, "no chunk stored in time"
+            time.sleep(0.005)
+        os.killpg(proc.pid, sig)
+        _, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.returncode, err
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory, prod_scan, prod_model):
+    """The same reconstruction (RES, CHUNK) run in one go: what a resumed run must equal."""
+    from svbrdf_tool.reconstruct import reconstruct_to_folder
+
+    out = tmp_path_factory.mktemp("resume-ref") / "whole"
+    reconstruct_to_folder(prod_scan, out, model=prod_model, resolution=RES, chunk=CHUNK, workers=1, progress=False)
+    return out
+
+
+def _without_report(out: Path) -> dict:
+    d = tree_digest(out)
+    d.pop("report.json"), d.pop("report.html")
+    return d
+
+
+def _statistics(out: Path) -> dict:
+    return json.loads((out / "report.json").read_text())["statistics"]
+
+
+@pytest.mark.slow
+def test_a_run_killed_outright_resumes_to_the_same_bytes(capfd, prod_scan, prod_model, uninterrupted, tmp_path):
+    out = tmp_path / "out"
+    code, err = _stop_after_chunks(_args(prod_scan, prod_model, out), out, signal.SIGKILL)
+    assert code == -signal.SIGKILL, err
+    assert not out.exists()
+    [tmp] = leftovers(tmp_path)  # killed outright: its temp folder stays, with the stored chunks
+    assert (tmp_path / tmp / "chunks" / "progress.npz").is_file()
+
+    code, stdout, err = run_cli(capfd, *_args(prod_scan, prod_model, out, "--resume"))
+    assert code == 0, err
+    report = json.loads((out / "report.json").read_text())
+    taken = report["resumed"]["chunks_taken_over"]
+    assert KILL_AFTER <= taken < report["resumed"]["chunks"] == 9, report["resumed"]
+    assert f"resumed: {taken} of 9 chunks" in err
+    assert _without_report(out) == _without_report(uninterrupted)  # maps, previews, viz, materials
+    assert maps_digest(out) == maps_digest(uninterrupted)
+    assert _statistics(out) == _statistics(uninterrupted)
+    assert "chunks" not in {p.name for p in out.rglob("*")} and "chunks" not in " ".join(report["outputs"])
+    assert leftovers(tmp_path) == [] and not (tmp_path / ".out.partial").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_keeps_the_chunks_beside_the_output_and_resume_takes_them(capfd, prod_scan, prod_model, uninterrupted,
+                                                                         tmp_path):
+    out = tmp_path / "out"
+    code, err = _stop_after_chunks(_args(prod_scan, prod_model, out), out, signal.SIGINT)
+    assert code == 130, err
+    assert_one_line(code, err, prefix="interrupted")
+    assert not out.exists() and leftovers(tmp_path) == []  # no temp folder: the chunks moved to .out.partial
+    partial = tmp_path / ".out.partial"
+    with np.load(partial / "progress.npz") as z:
+        stored = int(z["done"])
+    assert stored >= KILL_AFTER
+
+    code, _, err = run_cli(capfd, *_args(prod_scan, prod_model, out, "--resume"))
+    assert code == 0, err
+    assert json.loads((out / "report.json").read_text())["resumed"]["chunks_taken_over"] == stored
+    assert maps_digest(out) == maps_digest(uninterrupted)
+    assert _without_report(out) == _without_report(uninterrupted)
+    assert not partial.exists() and leftovers(tmp_path) == []
+
+
+def _fake_result(n: int, n_experts: int, n_leds: int, seed: int):
+    from svbrdf_tool.chunks import STATUS_BITS, ChunkResult, SparseStats
+
+    r = np.random.default_rng(seed)
+    f = lambda *s: r.random(s, dtype=np.float32)
+    return ChunkResult(normal=f(n, 3), tangent=f(n, 3), roughness=f(n, 2), rho_d=f(n, 3), rho_s=f(n, 3),
+                       expert=r.integers(0, n_experts, n).astype(np.int32), gate=f(n), cost=f(n), residual=f(n, 2),
+                       counts=r.integers(0, 9, n_experts), lum_sum=r.random((n_experts, n_leds)),
+                       lum_counts=r.integers(0, 9, n_experts), status_counts=r.integers(0, 9, STATUS_BITS),
+                       normals_clamped=int(r.integers(0, 3)), refined=0, sparse=SparseStats(5, 1, 2),
+                       timings={"inference": 0.5, "fitting": 1.0})
+
+
+def test_disk_store_takes_over_only_chunks_of_the_same_identity(tmp_path):
+    from svbrdf_tool.chunkstore import DiskStore, MemoryStore
+
+    ident = {"format": "svbrdf-tool/chunks", "measurements_sha256": "a" * 64, "settings": {"resolution": 32}}
+    results = [_fake_result(n, 4, 10, seed) for seed, n in enumerate((256, 256, 100))]
+    whole = MemoryStore(612, 4, 10)
+    for i, res in enumerate(results):
+        whole.write(i, 256 * i, res)
+
+    store, note = DiskStore.open(tmp_path / "c", ident, 612, 4, 10)
+    assert note is None and store.done == 0 and not (tmp_path / "c").exists()  # nothing to keep before a chunk
+    for i, res in enumerate(results[:2]):
+        store.write(i, 256 * i, res)
+    store.close()
+
+    again, note = DiskStore.open(tmp_path / "c", ident, 612, 4, 10)
+    assert note is None and again.done == again.resumed == 2
+    again.write(2, 512, results[2])
+    again.close()
+    for name, a in whole.arrays.items():
+        assert np.array_equal(again.read(name), a), name
+    assert np.array_equal(again.totals.lum_sum, whole.totals.lum_sum)
+    assert again.totals.sparse == whole.totals.sparse and again.totals.normals_clamped == whole.totals.normals_clamped
+    with pytest.raises(ValueError, match="chunk 1 written after 3"):
+        again.write(1, 256, results[1])
+
+    other = dict(ident, settings={"resolution": 64})
+    fresh, note = DiskStore.open(tmp_path / "c", other, 612, 4, 10)
+    assert fresh.done == 0 and "resolution" in note and "\n" not in note and not (tmp_path / "c").exists()
+
+
+def test_too_little_disk_is_refused_before_any_work(capfd, prod_scan, prod_model, tmp_path, monkeypatch):
+    import svbrdf_tool.reconstruct as rec
+
+    real = os.statvfs
+
+    class Small:
+        f_frsize = 4096
+        f_bavail = 10  # 40 KiB free
+
+    monkeypatch.setattr(rec.os, "statvfs", lambda p: Small() if Path(p).parent == tmp_path else real(p))
+    monkeypatch.setattr(rec, "run", lambda *a, **k: pytest.fail("work started"))
+    code, _, err = run_cli(capfd, "reconstruct", prod_scan, "-o", tmp_path / "out", "--model", prod_model,
+                           "--resolution", 8192, "-q")
+    line = assert_one_line(code, err, "8192x8192", "no space left on device", "needs up to 14.75", "GiB", "0.00 GiB free")
+    assert str(tmp_path) in line
+    assert not (tmp_path / "out").exists() and leftovers(tmp_path) == []
+    assert round(rec.disk_needed(8192) / 2**30, 1) == 14.8
