@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import io
 import json
 import os
 import uuid
@@ -30,6 +31,8 @@ from .camera import Camera
 
 FORMAT = "svbrdf-tool/device"
 MAX_LEDS = 100_000
+MAX_NPZ_BYTES = 256 << 20
+"""Largest LED arrays file read (100,000 LEDs of every array in float64 take 11 MB)."""
 #: Largest magnitudes accepted (finite values beyond them are typos or unit mix-ups; numpy would overflow on them):
 #: coordinates in mm (100 m), unnormalised normal components, LED intensities and matrix entries.
 MAX_COORD_MM = 1e5
@@ -289,7 +292,11 @@ def _array(doc_leds: dict, npz, key: str, path, shape_tail, dtype, default=None,
     if key in doc_leds:
         a = np.asarray(doc_leds[key], dtype=dtype)
     elif npz is not None and key in npz.files:
-        a = np.asarray(_npz_member(npz, key, getattr(npz, "_svbrdf_path", path), shape_tail, n), dtype=dtype)
+        where = getattr(npz, "_svbrdf_path", path)
+        member = _npz_member(npz, key, where, shape_tail, n)
+        if member.dtype.kind not in "biuf":
+            raise InputError(f"leds.{key} holds {member.dtype} values, not numbers", where)
+        a = np.asarray(member, dtype=dtype)
     elif default is not None:
         return default
     else:
@@ -332,36 +339,42 @@ def _device_from_json(doc: dict, path=None, base_dir: Path | None = None) -> Dev
             raise InputError(f"leds.count {leds['count']} exceeds the limit of {MAX_LEDS}", path)
         if not npz_path.is_file():  # missing, a folder, or a FIFO np.load would wait on forever
             raise InputError("LED arrays file not found or not a regular file (leds.arrays)", npz_path)
-        try:
-            npz = np.load(npz_path, allow_pickle=False)
+        if npz_path.stat().st_size > MAX_NPZ_BYTES:
+            raise InputError(f"LED arrays file is over {MAX_NPZ_BYTES >> 20} MiB (leds.arrays)", npz_path)
+        try:  # read whole: np.load leaks its file handle when the archive's directory is damaged
+            npz = np.load(io.BytesIO(npz_path.read_bytes()), allow_pickle=False)
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
             raise InputError(f"cannot read LED arrays ({e})", npz_path) from None
         if not hasattr(npz, "files"):  # a plain .npy, not an archive
             raise InputError("leds.arrays must name an .npz archive", npz_path)
         npz._svbrdf_path = npz_path  # named in errors about its members (see _array)
-    pos = _bounded("leds.positions_mm", _array(leds, npz, "positions_mm", path, (3,), np.float64), MAX_COORD_MM, path,
-                   " mm")
-    n = pos.shape[0]
-    if n == 0 or n > MAX_LEDS:
-        raise InputError(f"device has {n} LEDs; 1 to {MAX_LEDS} are allowed", path)
-    if "count" in leds and leds["count"] != n:
-        raise InputError(f"leds.count is {leds['count']} but {n} LED positions are given", path)
-    normals = _bounded("leds.normals", _array(leds, npz, "normals", path, (3,), np.float64, n=n), MAX_COMPONENT, path)
-    lengths = np.linalg.norm(normals, axis=1)
-    if np.any(lengths < 1e-6):
-        raise InputError("leds.normals holds a zero vector", path)
-    normals = normals / lengths[:, None]
-    intensity = _bounded("leds.intensity", _array(leds, npz, "intensity", path, (3,), np.float64, default=np.ones((n, 3)),
-                                                  n=n), MAX_INTENSITY, path)
-    if np.any(intensity < 0):
-        raise InputError("leds.intensity must be >= 0", path)
-    groups = _array(leds, npz, "groups", path, (), np.int64, default=np.arange(n), n=n)
-    if groups.min() < 0:
-        raise InputError("leds.groups must be >= 0", path)
-    used = np.unique(groups)
-    if used.size != groups.max() + 1:
-        raise InputError("leds.groups must use every index from 0 to G-1", path)
-    panel_rc = _array(leds, npz, "panel_rc", path, (3,), np.int64, default=np.stack([np.zeros(n, int), np.zeros(n, int), np.arange(n)], 1), n=n)
+    try:  # the archive is closed whatever its members hold (a truncated member raises in _array)
+        pos = _bounded("leds.positions_mm", _array(leds, npz, "positions_mm", path, (3,), np.float64), MAX_COORD_MM, path,
+                       " mm")
+        n = pos.shape[0]
+        if n == 0 or n > MAX_LEDS:
+            raise InputError(f"device has {n} LEDs; 1 to {MAX_LEDS} are allowed", path)
+        if "count" in leds and leds["count"] != n:
+            raise InputError(f"leds.count is {leds['count']} but {n} LED positions are given", path)
+        normals = _bounded("leds.normals", _array(leds, npz, "normals", path, (3,), np.float64, n=n), MAX_COMPONENT, path)
+        lengths = np.linalg.norm(normals, axis=1)
+        if np.any(lengths < 1e-6):
+            raise InputError("leds.normals holds a zero vector", path)
+        normals = normals / lengths[:, None]
+        intensity = _bounded("leds.intensity", _array(leds, npz, "intensity", path, (3,), np.float64, default=np.ones((n, 3)),
+                                                      n=n), MAX_INTENSITY, path)
+        if np.any(intensity < 0):
+            raise InputError("leds.intensity must be >= 0", path)
+        groups = _array(leds, npz, "groups", path, (), np.int64, default=np.arange(n), n=n)
+        if groups.min() < 0:
+            raise InputError("leds.groups must be >= 0", path)
+        used = np.unique(groups)
+        if used.size != groups.max() + 1:
+            raise InputError("leds.groups must use every index from 0 to G-1", path)
+        panel_rc = _array(leds, npz, "panel_rc", path, (3,), np.int64, default=np.stack([np.zeros(n, int), np.zeros(n, int), np.arange(n)], 1), n=n)
+    finally:
+        if npz is not None:
+            npz.close()
     ang_cos = ang_val = None
     if "angular_profile" in leds:
         ang_cos = np.asarray(leds["angular_profile"]["cos"], float)
