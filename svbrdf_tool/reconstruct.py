@@ -27,14 +27,25 @@ from pathlib import Path
 
 import numpy as np
 
+from . import capture
+from .capture.ingest import physical_memory_bytes
 from .chunks import CHUNK_QUANTUM, TEXEL_BYTES, TEXEL_FIELDS, ChunkProcessor, ChunkTotals, aligned_chunk, chunk_slices, limit_normals
 from .chunkstore import DiskStore, MemoryStore, measurements_digest, run_identity
-from .errors import InputError
+from .dist import run_chunks
+from .errors import InputError, OutputError
 from .fitting import FitConfig
+from .inference import load_model
+from .outdir import atomic_output_dir, write_json
+from .outputs.gltf import write_gltf
+from .outputs.report_html import write_report_html
+from .outputs.textures import DEFAULT_TEXTURE_SIZE, material_factor, reduced
+from .outputs.usd import write_usd
+from .physics import Rig
 from .progress import Progress
 from .report import ReconstructedSVBRDF, build_report
-from .outputs.textures import DEFAULT_TEXTURE_SIZE, material_factor
+from .safety import path_input, scan_folder
 from .svbrdf import SVBRDF
+from .viz import write_gating_pictures, write_residual_picture
 
 __all__ = ["CHUNK_QUANTUM", "ChunkProcessor", "FIT_PRESETS", "ReconstructConfig", "Reconstruction", "aligned_chunk",
            "default_model_dir", "limit_normals", "reconstruct", "reconstruct_to_folder", "reconstruction_inputs", "run"]
@@ -131,8 +142,6 @@ def _check_model_memory(net, device) -> None:
     The gating pictures sum lumitexels per expert: ``n_experts x n_leds`` float64, kept
     twice (the running sum and one chunk's); refused before anything is allocated.
     """
-    from .capture.ingest import physical_memory_bytes
-
     n_experts = int(net.card.get("n_experts", 1))
     need = 2 * 8 * n_experts * int(device.n_leds)
     have = physical_memory_bytes()
@@ -140,6 +149,35 @@ def _check_model_memory(net, device) -> None:
         raise InputError(
             f"n_experts {n_experts} x {device.n_leds} LEDs would need {need / 2**30:.1f} GiB for the per-expert "
             f"lumitexel sums, more than half of this machine's {have / 2**30:.1f} GiB", Path(net.path) / "card.json")
+
+
+MEMORY_BASE_BYTES = 2000 << 20
+"""Peak memory of a reconstruction besides what grows with the texels: the model, the two specular buffers of
+the pipelined chunks (2 x 8,192 x 12,288 float32), the fitting workers (docs/performance.md)."""
+MEMORY_BYTES_PER_TEXEL = 380
+"""Peak memory per texel besides the measurements (12 bytes per pattern): positions, the chunk results, the
+assembled maps and the copies their writers make; with the measurements 524 bytes at 12 patterns, against
+511 measured between 1024² and 2048² (docs/performance.md, "Resolution and memory")."""
+
+
+def memory_needed(resolution: int, n_patterns: int) -> int:
+    """Bytes of memory a reconstruction at ``resolution`` with ``n_patterns`` patterns needs at its peak, about.
+
+    >>> round(memory_needed(1024, 12) / 2**30, 1), round(memory_needed(4096, 12) / 2**30, 1)
+    (2.5, 10.1)
+    """
+    return MEMORY_BASE_BYTES + int(resolution) ** 2 * (12 * int(n_patterns) + MEMORY_BYTES_PER_TEXEL)
+
+
+def _check_run_memory(resolution: int, scan) -> None:
+    """Refuse, before any pixel is read, a resolution whose maps would not fit in this machine's memory (a run
+    that would otherwise die after hours of work)."""
+    need = memory_needed(resolution, scan.n_patterns)
+    have = physical_memory_bytes()
+    if have is not None and need > have:
+        raise InputError(
+            f"a {resolution}x{resolution} reconstruction needs about {need / 2**30:.1f} GiB of memory, more than "
+            f"this machine's {have / 2**30:.1f} GiB; use a lower resolution", scan.manifest_path)
 
 
 MAP_DEFAULTS = {"normal": (0.0, 0.0, 1.0), "tangent": (1.0, 0.0, 0.0), "roughness": (0.5, 0.5)}
@@ -218,10 +256,6 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
     same bytes as an uninterrupted run's.  Chunks of other inputs or settings are removed
     and the run starts from the first chunk (report.json says why, under ``warnings``).
     """
-    from .capture import ingest, load_scan
-    from .inference import load_model
-    from .physics import Rig
-
     cfg = _checked(replace(config, **settings) if config is not None else default_config(**settings))
     if executor not in ("local", "ray"):
         raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
@@ -236,10 +270,11 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
     timer.add("load_model", time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    scan = load_scan(scan_dir, patterns=patterns)  # headers only: cheap
+    scan = capture.load_scan(scan_dir, patterns=patterns)  # headers only: cheap
     net.check(scan.device, scan.patterns_sha256, source=Path(scan_dir))  # refuse a mismatch before reading pixels
     _check_model_memory(net, scan.device)
-    meas = ingest(scan, resolution=cfg.resolution, progress=progress)
+    _check_run_memory(cfg.resolution, scan)
+    meas = capture.ingest(scan, resolution=cfg.resolution, progress=progress)
     timer.add("ingest", time.perf_counter() - t0)
     device = meas.device
 
@@ -285,8 +320,6 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
                                    fit_config=cfg.fit)
         results = processor.pipelined(chunks)
     else:
-        from .dist import run_chunks
-
         results = run_chunks(model_dir, device, patterns_arr, n_experts, chunks, address=address, threads=1,
                              sparse=cfg.sparse, refine=cfg.refine, fit_config=cfg.fit)
     first = store.done
@@ -338,8 +371,6 @@ def reconstruction_inputs(scan_dir, model=None, patterns=None) -> list[tuple[str
     and patterns file lie inside its folder (scan paths that resolve outside it are
     refused when the scan is read).
     """
-    from .safety import path_input, scan_folder
-
     scans = scan_dir if isinstance(scan_dir, (list, tuple)) else [scan_dir]
     model_dir = os.fspath(model) if model is not None else os.fspath(default_model_dir())
     return [("scan folder", scan_folder(s)) for s in scans] + [("model package", model_dir),
@@ -378,8 +409,6 @@ def disk_needed(resolution: int, materials: bool = True) -> int:
 def check_disk(folder: Path, resolution: int, materials: bool = True, held: int = 0) -> None:
     """Refuse (one-line :class:`~svbrdf_tool.errors.OutputError`) when the file system of ``folder`` has less free
     space than :func:`disk_needed` less ``held`` bytes already there (the chunks a resumed run takes over)."""
-    from .errors import OutputError
-
     try:
         st = os.statvfs(folder)
     except OSError:
@@ -416,10 +445,6 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, config: ReconstructConf
     ``kwargs`` are :func:`reconstruct`'s (``patterns``, ``progress``, ``executor``,
     ``address`` and :class:`ReconstructConfig` fields).
     """
-    from .outdir import atomic_output_dir, write_json
-    from .outputs.report_html import write_report_html
-    from .viz import write_gating_pictures, write_residual_picture
-
     inputs = reconstruction_inputs(scan_dir, model, kwargs.get("patterns"))
     run_kwargs = {k: kwargs.pop(k) for k in ("patterns", "progress", "executor", "address") if k in kwargs}
     cfg = _checked(replace(config, **kwargs) if config is not None else default_config(**kwargs))
@@ -463,10 +488,6 @@ def write_materials(svbrdf: SVBRDF, directory: Path, texture_size: int | None = 
     Their textures have at most ``texture_size`` texels per side (None: the maps' resolution;
     :func:`svbrdf_tool.outputs.textures.reduced`); the maps folder keeps the full resolution.
     """
-    from .outputs.gltf import write_gltf
-    from .outputs.textures import reduced
-    from .outputs.usd import write_usd
-
     svbrdf = reduced(svbrdf, texture_size)
     written = []
     written.append(str(write_gltf(svbrdf, Path(directory) / "material.gltf")))
