@@ -29,6 +29,10 @@ from pathlib import Path
 
 from ._pools import sigint_blocked, worker_signals
 from .errors import InputError, SvbrdfError
+from .outdir import salvage_temp_folders
+from .outputs.report_html import write_batch_summary_html
+from .reconstruct import CHUNKS_DIR, reconstruct_to_folder, reconstruction_inputs
+from .safety import check_output
 from .schema import read_json
 
 SUMMARY_FILE = "batch-summary.json"
@@ -82,9 +86,6 @@ def output_names(scans) -> list[str]:
 def _clean_leftovers(out_root: Path) -> None:
     """Temp folders a killed batch left: their completed chunks are kept for the scan's resumed run
     (``.NAME.partial``), the rest is removed; a folder a live run holds is left alone (:mod:`svbrdf_tool.outdir`)."""
-    from .outdir import salvage_temp_folders
-    from .reconstruct import CHUNKS_DIR
-
     salvage_temp_folders(out_root, CHUNKS_DIR)
 
 
@@ -129,8 +130,6 @@ def _run_one(scan: str, out: str, kwargs: dict) -> BatchItem:
 
 
 def _reconstruct_one(scan: str, out: str, kwargs: dict) -> BatchItem:
-    from .reconstruct import reconstruct_to_folder
-
     t0 = time.perf_counter()
     try:
         reconstruct_to_folder(scan, out, overwrite=False, resume=True, **kwargs)
@@ -175,9 +174,6 @@ def batch(
     out_root = Path(out_root)
     outs = [str(out_root / n) for n in output_names(scans)]
     # before anything is created: no output folder may be, contain or lie inside any input of the batch
-    from .reconstruct import reconstruction_inputs
-    from .safety import check_output
-
     check_output(outs, reconstruction_inputs(scans, model, reconstruct_kwargs.get("patterns")))
     out_root.mkdir(parents=True, exist_ok=True)
     _clean_leftovers(out_root)
@@ -226,8 +222,6 @@ def batch(
         "items": [asdict(it) for it in result],
     }
     (out_root / SUMMARY_FILE).write_text(json.dumps(summary, indent=1) + "\n")
-    from .outputs.report_html import write_batch_summary_html
-
     write_batch_summary_html(out_root, result)  # the same rows, with thumbnails and links to each report.html
     return result
 

@@ -16,11 +16,15 @@ maps are byte-identical (tests/production/test_determinism.py).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .errors import InputError
+from .fitting import FitConfig, fit_lumitexels, shutdown_pool
+from .fitting.refine import RefineConfig
+from .inference.sparse import BLOCK, PROBE_STRIDE, plan_for, sparse_supported
 
 CHUNK_QUANTUM = 256
 """Chunks of texels start at multiples of this many valid texels (the fitting's own chunk,
@@ -255,8 +259,6 @@ class ChunkProcessor:
 
     def __init__(self, net, rig, patterns, n_experts: int, workers: int = 1, led_intensity_rgb=None,
                  sparse: bool = True, refine: bool = False, fit_config=None):
-        from .inference.sparse import plan_for, sparse_supported
-
         self.net, self.rig, self.patterns = net, rig, np.asarray(patterns, np.float32)
         self.refine = bool(refine)
         self.fit_config = fit_config
@@ -303,8 +305,6 @@ class ChunkProcessor:
         array of at least (N, L), receives the specular lumitexels (its first N rows;
         reusing one saves the page faults of a fresh 400 MB array per chunk).
         """
-        from .inference.sparse import BLOCK, PROBE_STRIDE
-
         plan = self.plan
         gray = np.asarray(gray)
         N = gray.shape[0]
@@ -357,8 +357,6 @@ class ChunkProcessor:
         if self.workers <= 1:
             yield from (self(*c) for c in chunks)
             return
-        from concurrent.futures import ThreadPoolExecutor
-
         buffers = [None, None]
         pending = None
         ex = ThreadPoolExecutor(1, thread_name_prefix="svbrdf-fit")
@@ -382,8 +380,6 @@ class ChunkProcessor:
         finally:
             if pending is not None:  # stopped early (an error, Ctrl-C): end the running fit now, then wait for it
                 if not pending.done():
-                    from .fitting import shutdown_pool
-
                     shutdown_pool()  # its workers ignore SIGINT: without this a Ctrl-C would wait for the chunk
                 pending.exception()
             ex.shutdown(wait=True)
@@ -399,19 +395,12 @@ class ChunkProcessor:
         return Decoded(outputs=out, sample=sample, sparse=sparse, seconds=time.perf_counter() - t0)
 
     def _fit_config(self):
-        from dataclasses import replace
-
-        from .fitting import FitConfig
-        from .fitting.refine import RefineConfig
-
         base = self.fit_config if self.fit_config is not None else FitConfig()
         return replace(base, candidates="coarse-window" if self.plan is not None else "all",  # the LEDs decoded
                        refine=(base.refine or RefineConfig()) if self.refine else None)
 
     def fit_stage(self, inferred: Decoded, positions_mm, rgb) -> ChunkResult:
         """GGX fit of one chunk decoded by :meth:`infer_stage`."""
-        from .fitting import fit_lumitexels
-
         out, sample = inferred.outputs, inferred.sample
         t1 = time.perf_counter()
         e = out["expert"].astype(np.int64)

@@ -34,7 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .chunks import TEXEL_FIELDS, ChunkResult, ChunkTotals
+from ._version import __version__
+from .chunks import TEXEL_BYTES, TEXEL_FIELDS, ChunkResult, ChunkTotals
+from .errors import InputError
+from .schema import read_json
 
 FORMAT = "svbrdf-tool/chunks"
 RUN_FILE = "run.json"
@@ -56,8 +59,6 @@ def measurements_digest(rgb, mask) -> str:
 def run_identity(*, measurements_sha256: str, model_sha256: str, device_fingerprint: str, patterns_sha256: str,
                  settings: dict, n_valid: int, chunk: int) -> dict:
     """What chunks must have been computed from to be taken over: JSON-ready."""
-    from ._version import __version__
-
     return json.loads(json.dumps({
         "format": FORMAT, "version": 1, "svbrdf_tool_version": __version__,
         "measurements_sha256": measurements_sha256, "model_sha256": model_sha256,
@@ -124,9 +125,6 @@ class DiskStore:
         return store, note
 
     def _take_over(self) -> str | None:
-        from .errors import InputError
-        from .schema import read_json
-
         try:
             earlier = read_json(self.folder / RUN_FILE)
         except InputError as e:
@@ -207,6 +205,4 @@ class DiskStore:
 
 def disk_bytes(n_texels: int) -> int:
     """Bytes the on-disk store takes for ``n_texels`` valid texels (the running sums aside)."""
-    from .chunks import TEXEL_BYTES
-
     return int(n_texels) * TEXEL_BYTES

@@ -18,17 +18,20 @@ cluster has GPUs, actors ask for one GPU each and ONNX Runtime uses CUDA.
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
 
 import numpy as np
 
 from .chunks import ChunkProcessor
 from .errors import InputError, SvbrdfError
+from .inference import load_model
+from .physics import Rig
 
 
 def _ray():
     try:
-        import ray
+        import ray  # the optional dist extra: imported only when the Ray executor is asked for
     except ImportError:
         raise InputError("the ray executor needs Ray: pip install 'svbrdf-tool[dist]'") from None
     return ray
@@ -41,8 +44,6 @@ CONNECT_TIMEOUT_S = 5.0
 
 def _probe(address: str) -> None:
     """Refuse ``HOST:PORT`` (or ``ray://HOST:PORT``) when nothing accepts a TCP connection there."""
-    import socket
-
     hostport = address.split("://", 1)[1] if "://" in address else address
     host, sep, port = hostport.rpartition(":")
     if not sep or not port.isdigit():
@@ -71,9 +72,6 @@ def _actor_class(ray):
     @ray.remote
     class ChunkActor:
         def __init__(self, model_dir, device, patterns, n_experts, threads, sparse=True, refine=False, fit_config=None):
-            from .inference import load_model
-            from .physics import Rig
-
             net = load_model(model_dir, threads=threads)
             self.proc = ChunkProcessor(net, Rig.from_device(device), patterns, n_experts, workers=1,
                                        led_intensity_rgb=device.led_intensity, sparse=sparse, refine=refine,
@@ -103,7 +101,7 @@ def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, act
     the results are its :class:`~svbrdf_tool.chunks.ChunkResult`.
     """
     ray = init_ray(address)
-    from ray.exceptions import RayActorError, RayTaskError
+    from ray.exceptions import RayActorError, RayTaskError  # Ray is optional (init_ray above said so if missing)
 
     model_dir = Path(model_dir).absolute()
     resources = ray.cluster_resources()
@@ -115,7 +113,7 @@ def run_chunks(model_dir, device, patterns, n_experts, chunks, address=None, act
         opts["num_gpus"] = max(gpus / n, 0.01)
     pool = [Actor.options(**opts).remote(str(model_dir), device, np.asarray(patterns), n_experts, threads, sparse, refine,
                                          fit_config) for _ in range(n)]
-    from ray.util import ActorPool
+    from ray.util import ActorPool  # Ray is optional
 
     try:
         yield from ActorPool(pool).map(lambda a, c: a.process.remote(*c), chunks)

@@ -27,6 +27,8 @@ import shutil
 import uuid
 from pathlib import Path
 
+import numpy as np
+
 from .errors import InputError, MismatchError, OutputError
 from .safety import check_output, check_replaceable
 
@@ -42,7 +44,7 @@ def partial_dir(target: str | os.PathLike) -> Path:
 def _lock(folder: Path):
     """An exclusive ``flock`` on ``folder`` (held until the returned descriptor is closed), or None if another
     process holds it."""
-    import fcntl
+    import fcntl  # POSIX only: the lock is the one thing here that needs it
 
     try:
         fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
@@ -194,8 +196,6 @@ def write_json(path: str | os.PathLike, doc) -> None:
 
 
 def _json_default(o):
-    import numpy as np
-
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

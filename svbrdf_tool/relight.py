@@ -43,12 +43,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
+from .capture import load_scan, merge_capture, read_frame, to_device_units
+from .capture.radiometry import from_device_units
+from .capture.scan import Capture, read_frame_header, resolve_inside
 from .device import Device, load_device
 from .errors import InputError, MismatchError, OutputError
 from .io.images import srgb_encode, write_exr, write_png8
 from .patterns import load_patterns, patterns_sha256
 from .safety import check_output, device_inputs, path_input, scan_folder
+from .simulate import camera_hits, random_pattern, render_camera, scaled_device
+from .simulate.render import default_workers
 from .svbrdf import SVBRDF
 
 UNITS = ("device", "camera")
@@ -85,8 +91,6 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None, data_rang
     >>> round(ssim(x, x)[0], 6)
     1.0
     """
-    from scipy.ndimage import gaussian_filter
-
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
     if a.shape != b.shape or a.ndim != 2:
@@ -159,8 +163,6 @@ def resolve_pattern(device: Device, pattern=None, row: int | None = None, led: i
         p[int(led)] = 1.0
         return p, {"kind": "led", "led": int(led)}
     if pattern_seed is not None:
-        from .simulate import random_pattern
-
         return (random_pattern(int(pattern_seed), L, pattern_kind),
                 {"kind": "seed", "pattern_seed": int(pattern_seed), "pattern_kind": pattern_kind})
     if isinstance(pattern, np.ndarray):
@@ -209,8 +211,6 @@ def relight(svbrdf: SVBRDF, device: Device, pattern: np.ndarray, units: str = "d
 
     ``camera_scale`` scales the camera resolution (as ``simulate --camera-scale``).
     """
-    from .simulate import render_camera, scaled_device
-
     if units not in UNITS:
         raise InputError(f"unknown units '{units}'; valid units: {', '.join(UNITS)}")
     if exposure_s is not None and not (exposure_s > 0):
@@ -219,8 +219,6 @@ def relight(svbrdf: SVBRDF, device: Device, pattern: np.ndarray, units: str = "d
     view = render_camera(svbrdf, dev, np.asarray(pattern, np.float32)[None], workers=workers, progress=progress)
     img = view.images[0]
     if units == "camera":
-        from .capture.radiometry import from_device_units
-
         img = from_device_units(img, dev) * np.float32(1.0 if exposure_s is None else exposure_s)
     return RelitImage(image=img, mask=view.mask, units=units, exposure_s=exposure_s if units == "camera" else None)
 
@@ -259,8 +257,6 @@ def relight_to_file(recon_dir, output, device=None, pattern=None, row=None, led=
                     pattern_kind: str = "uniform", units: str = "device", exposure_s=None, camera_scale: float = 1.0,
                     workers: int | None = None, progress: bool = True) -> dict:
     """Load ``recon_dir``, relight it (:func:`relight`) and write ``output``; returns a summary dict."""
-    from .simulate.render import default_workers
-
     t0 = time.perf_counter()
     sv = load_maps(recon_dir)
     device = device if device is not None else default_device_for(sv, recon_dir)
@@ -288,8 +284,6 @@ def relight_to_file(recon_dir, output, device=None, pattern=None, row=None, led=
 # ----------------------------------------------------------------- validate
 def _holdout_capture(scan, index: int):
     """The held-out capture ``index`` of ``meta.holdout`` as (Capture, pattern (L,), info)."""
-    from .capture.scan import Capture, read_frame_header, resolve_inside
-
     hold = scan.meta.get("holdout") if isinstance(scan.meta, dict) else None
     caps = hold.get("captures") if isinstance(hold, dict) else None
     malformed = InputError("meta.holdout is malformed (needs patterns.file, patterns.sha256 and a list of captures, "
@@ -376,10 +370,6 @@ def validate(recon_dir, scan_dir, capture: int | None = None, holdout: int | Non
     dict with ``ssim``, ``psnr_db``, ``rmse_linear_rel``, the capture, the pixel count,
     the tone-mapping scale and the files written.
     """
-    from .capture import load_scan, merge_capture, read_frame, to_device_units
-    from .simulate import render_camera, scaled_device
-    from .simulate.render import default_workers
-
     t0 = time.perf_counter()
     if (capture is None) == (holdout is None):
         raise InputError("give exactly one of --capture K (a scan capture) or --holdout K (a held-out capture)")
@@ -416,8 +406,6 @@ def validate(recon_dir, scan_dir, capture: int | None = None, holdout: int | Non
 
     dev = scan.device
     if downsample > 1:
-        from .simulate import camera_hits
-
         photo = _downsample(photo, downsample)
         # a block counts if all its pixels are unclipped and see the sample (no background mixed in)
         inside = camera_hits(scan.device).mask & unclipped

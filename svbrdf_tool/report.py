@@ -15,6 +15,7 @@ import numpy as np
 
 from ._version import __version__
 from .chunks import MAX_NORMAL_ANGLE_DEG, ChunkTotals
+from .fitting import fit
 from .outputs.report_html import write_report_html
 from .svbrdf import SVBRDF
 
@@ -50,8 +51,6 @@ def residual_summary(residual, refined: int, refine: bool) -> dict:
 
 def status_summary(status_counts) -> dict:
     """Texels per fit status flag (svbrdf_tool.fitting: NO_DIFFUSE, NO_SPECULAR, ...)."""
-    from .fitting import fit
-
     out = {}
     for name in ("NO_DIFFUSE", "NO_SPECULAR", "INIT_FALLBACK", "NOT_CONVERGED", "NO_SIGNAL"):
         bit = getattr(fit, name)

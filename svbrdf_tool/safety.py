@@ -33,6 +33,7 @@ import re
 from pathlib import Path
 
 from .errors import OutputError, SvbrdfError
+from .schema import read_json
 
 #: Short statement of the rule for the ``--help`` of commands that write a folder.
 FOLDER_RULE_HELP = ("Must not be, contain or lie inside an input; a folder holding scan.json, card.json or "
@@ -114,8 +115,6 @@ def check_output(outputs, inputs) -> None:
 
 def _doc(path: Path) -> dict | None:
     """The JSON object in ``path``; None if it is missing, unreadable or not an object."""
-    from .schema import read_json
-
     if not path.is_file():
         return None
     try:

@@ -15,9 +15,13 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
 import re
+import stat
 from importlib import resources
 from typing import Any
+
+import numpy as np
 
 from .errors import InputError
 
@@ -178,8 +182,6 @@ class _Refused:
 
 def _bracket_depth(data: bytes) -> int:
     """Deepest nesting of the brackets in ``data`` (all of them), counted in chunks with numpy, no recursion."""
-    import numpy as np
-
     brackets = data.translate(None, _NOT_A_BRACKET)
     deepest, depth, step = 0, 0, 1 << 22
     for i in range(0, len(brackets), step):
@@ -280,9 +282,6 @@ def read_json(path, schema_name: str | None = None, max_bytes: int = MAX_JSON_BY
     integers beyond 64 bits, strings with a lone surrogate escape (``"\\ud800"``),
     and, with ``schema_name``, anything ``schemas/<schema_name>.schema.json`` refuses.
     """
-    import os
-    import stat
-
     try:
         st = os.stat(path)
         if not stat.S_ISREG(st.st_mode):

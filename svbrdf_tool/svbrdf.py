@@ -29,6 +29,8 @@ import numpy as np
 
 from .errors import InputError
 from .io.images import read_image, write_exr, write_png8
+from .safety import check_not_protected, check_output
+from .schema import read_json
 
 FORMAT = "svbrdf-tool/svbrdf"
 MAP_FILES = {
@@ -96,8 +98,6 @@ class SVBRDF:
         ``directory`` is, contains or lies inside one of :attr:`sources`, or holds a
         scan.json, card.json or device.json (:mod:`svbrdf_tool.safety`).
         """
-        from .safety import check_not_protected, check_output
-
         check_output(directory, self.sources)
         check_not_protected(directory)
         d = Path(directory)
@@ -150,8 +150,6 @@ class SVBRDF:
             raise InputError("not an SVBRDF folder (no maps/ inside)", d)
         meta = {}
         if (d / "svbrdf.json").exists():
-            from .schema import read_json
-
             meta = read_json(d / "svbrdf.json")
             if not isinstance(meta, dict) or meta.get("format") != FORMAT:
                 raise InputError(f"format must be '{FORMAT}'", d / "svbrdf.json")

@@ -5,8 +5,8 @@ The import graph is read from the source with ``ast`` (nothing is imported), ove
 import counted, those inside functions too: an import moved into a function still
 makes its module depend on the other.  An import inside a function must say why in a
 comment on its line or the line above (it keeps torch, Ray or another optional
-library out of the modules that do not need it); the stages listed in
-:data:`COMMENTED_STAGES` are held to that.  Imports under ``if TYPE_CHECKING:`` are
+library out of the modules that do not need it); every stage but ``cli`` is held to
+that (:data:`COMMENTED_STAGES`).  Imports under ``if TYPE_CHECKING:`` are
 annotations only, never run, and are no edge.
 """
 
@@ -36,7 +36,9 @@ STAGES = (
     ("cli", {"cli", ""}),
 )
 STAGE_OF = {part: i for i, (_, parts) in enumerate(STAGES) for part in parts}
-COMMENTED_STAGES = {"device", "physics", "fitting"}
+COMMENTED_STAGES = {name for name, _ in STAGES} - {"cli"}
+"""Every stage but the command line, whose subcommands import the library when they run (``svbrdf-tool --help``
+and the start of every command stay fast; docs/design.md section 6)."""
 
 
 def _modules() -> dict[str, tuple[Path, bool]]:

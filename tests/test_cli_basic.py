@@ -50,12 +50,14 @@ def test_console_script_version():
     assert r.stdout.strip() == f"svbrdf-tool, version {svbrdf_tool.__version__}"
 
 
+@pytest.mark.slow
 def test_console_script_bad_device_exits_2_with_one_line():
     r = _subprocess("device-info", "builtin:no-such-rig")
     line = _assert_one_line_error(r.returncode, r.stdout, r.stderr)
     assert "no-such-rig" in line and "lightstage-12288" in line and "lightstage-mini" in line
 
 
+@pytest.mark.slow
 def test_console_script_device_info():
     r = _subprocess("device-info", "lightstage-mini")
     assert r.returncode == 0, r.stderr

@@ -1,5 +1,6 @@
 """Packaging: every subpackage is listed in pyproject.toml (a wheel would miss it otherwise)."""
 
+import pytest
 import tomllib
 from pathlib import Path
 
@@ -16,6 +17,7 @@ def test_every_subpackage_is_listed():
     assert (ROOT / "models" / "export" / "__init__.py").is_file()
 
 
+@pytest.mark.slow
 def test_runtime_import_needs_no_torch():
     import subprocess
     import sys

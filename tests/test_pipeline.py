@@ -37,6 +37,7 @@ def _processor(chunks, workers):
     return ChunkProcessor(net, rig, patterns, net.n_experts, workers=workers, led_intensity_rgb=led_rgb)
 
 
+@pytest.mark.slow
 def test_pipelined_results_equal_the_chunk_by_chunk_results(chunks):
     parts = chunks[-1]
     proc = _processor(chunks, workers=2)
@@ -51,6 +52,7 @@ def test_pipelined_results_equal_the_chunk_by_chunk_results(chunks):
         assert a.sparse == b.sparse and a.sparse is not None
 
 
+@pytest.mark.slow
 def test_a_buffer_is_not_overwritten_while_its_fit_reads_it(chunks, monkeypatch):
     """Each fit sees its chunk's specular lumitexels unchanged until it ends (the next chunk goes to the other buffer)."""
     parts = chunks[-1]
@@ -78,6 +80,7 @@ def test_pipelined_with_one_worker_runs_the_chunks_in_turn(chunks):
     assert [len(r) for r in piped] == [c[0].shape[0] for c in parts]
 
 
+@pytest.mark.slow
 def test_an_error_in_a_fit_reaches_the_caller_and_stops_the_pipeline(chunks):
     parts = chunks[-1]
     proc = _processor(chunks, workers=2)
@@ -101,6 +104,7 @@ def test_specular_out_is_zeroed_and_filled_like_a_fresh_array(chunks):
         proc.infer_sparse(gray, pos, specular_out=np.zeros((2, net.n_leds), np.float32))
 
 
+@pytest.mark.slow
 def test_the_fit_reuses_its_shared_memory_and_shutdown_frees_it():
     from svbrdf_tool.device import load_device
     from svbrdf_tool.fitting import FitConfig, fit_lumitexels, pool, shutdown_pool

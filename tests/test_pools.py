@@ -51,6 +51,7 @@ if __name__ == "__main__":
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("action", ["default", "file"])
 def test_a_worker_ends_with_its_parent(tmp_path, action):
     """The child of a parent that exits without ending it ends at once, not after its 120 s sleep.

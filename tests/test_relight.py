@@ -157,6 +157,7 @@ def test_validate_errors(scans, kw, match):
 
 
 # --------------------------------------------------------------------- CLI
+@pytest.mark.slow
 def test_relight_and_validate_cli(scans, tmp_path, capsys):
     code, out, err = _run(capsys, "relight", scans / "clean" / "gt", "--led", 3,
                           "--workers", 1, "-o", tmp_path / "led.png", "-q")

@@ -282,6 +282,7 @@ def _mutate(data, doc):
     return doc
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, base", [("device", 0), ("device", 1), ("scan", 0)])
 def test_every_scalar_confused_judged_alike(name, base):
     """Exhaustive: each number or boolean of a valid document swapped for a value Python finds equal or close."""
@@ -304,6 +305,7 @@ def test_every_scalar_confused_judged_alike(name, base):
     assert n > 20
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, base", [("device", 0), ("device", 1), ("scan", 0)])
 @HYPOTHESIS
 @given(data=st.data())

@@ -275,7 +275,7 @@ def export_run(run_dir, out_dir, name: str | None = None, overwrite: bool = Fals
     """
     # torch only here, where a training run is read: the card and graph functions above need none
     from ..training.checkpoint import load_trained_model
-    from ..training.models import export_weights
+    from ..training.models import export_weights  # torch: only when exporting a training run
 
     inputs = [("training run", run_dir)]
     check_output(out_dir, inputs)

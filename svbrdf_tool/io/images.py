@@ -30,7 +30,7 @@ could leave it on a deleted temporary file."""
 
 
 def _oiio():
-    import OpenImageIO as oiio
+    import OpenImageIO as oiio  # loads its plugins (~0.3 s): only when an image is read or written
 
     return oiio
 

@@ -30,6 +30,7 @@ the ``.mtlx`` expects the same convention of its geometry's UV0.
 
 from __future__ import annotations
 
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
 MTLX_VERSION = "1.39"
@@ -200,8 +201,6 @@ def document_xml(nodes: list[Node], material_name: str) -> str:
     """The MaterialX XML document (version 1.39) of ``nodes`` plus a ``surfacematerial`` named
     ``material_name`` bound to the last node.  Written with the standard library, so writing
     needs no MaterialX installation (validation does: :func:`validate_mtlx`)."""
-    import xml.etree.ElementTree as ET
-
     root = ET.Element("materialx", {"version": MTLX_VERSION, "colorspace": "lin_rec709"})
     by_name = {n.name: n for n in nodes}
     for n in nodes:
@@ -226,7 +225,7 @@ def document_xml(nodes: list[Node], material_name: str) -> str:
 
 def load_standard_libraries():
     """MaterialX's standard data libraries (stdlib, pbrlib, bxdf incl. gltf_pbr) as a Document."""
-    import MaterialX as mx
+    import MaterialX as mx  # usd-core's MaterialX bindings, only when a document is validated
 
     lib = mx.createDocument()
     mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), lib)
@@ -236,7 +235,7 @@ def load_standard_libraries():
 def validate_mtlx(path) -> tuple[bool, str]:
     """``(ok, message)`` of MaterialX's ``Document.validate`` on the file at ``path``, with the
     standard libraries imported so that every node resolves to its nodedef."""
-    import MaterialX as mx
+    import MaterialX as mx  # as in load_standard_libraries
 
     doc = mx.createDocument()
     mx.readFromXmlFile(doc, str(path))

@@ -16,9 +16,11 @@ scripts that ``<script src>`` loads from ``report/`` in either case, file:// or 
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import json
 import shutil
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import unquote
 
@@ -112,9 +114,6 @@ def make_server(folder, port: int = 0):
 
     Call ``serve_forever()`` on it and ``server_close()`` after; requests are not logged.
     """
-    import functools
-    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
-
     class Handler(SimpleHTTPRequestHandler):
         def do_GET(self):  # noqa: N802 (the base class's name)
             if self.path == "/favicon.ico" and not Path(self.directory, "favicon.ico").is_file():

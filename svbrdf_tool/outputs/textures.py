@@ -35,7 +35,7 @@ images are written without any flip; USD's ``st`` flips ``t`` instead.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -399,8 +399,6 @@ def reduced(svbrdf, texture_size: int | None):
     texel is masked out.  Expert, gate and residual maps are not carried.  Works one row of
     blocks at a time (memory: ``f`` rows of the maps in float64).
     """
-    from dataclasses import replace
-
     R = svbrdf.resolution
     f = material_factor(R, texture_size)
     if f == 1:

@@ -74,7 +74,7 @@ def _texture_names(stem: str, tex: MaterialTextures) -> dict:
 
 def build_stage(stage, tex: MaterialTextures, files: dict, sample_size_mm, name: str, extras: dict | None = None):
     """Author the sample, its mesh and its material on ``stage`` (a new, empty stage)."""
-    from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt
+    from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt  # usd-core loads in ~0.5 s: only when USD is written
 
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
@@ -205,7 +205,7 @@ def write_usd(svbrdf, path: str | os.PathLike, *, name: str | None = None, sourc
     failure).  Raises :class:`~svbrdf_tool.errors.InputError` for invalid maps and
     :class:`~svbrdf_tool.errors.OutputError` for a bad or unwritable ``path``.
     """
-    from pxr import Sdf, Usd, UsdUtils
+    from pxr import Sdf, Usd, UsdUtils  # as in write_usd
 
     check_output(path, getattr(svbrdf, "sources", ()))  # never over the maps folder it was read from (svbrdf_tool.safety)
     path = check_suffix(path, SUFFIXES)

@@ -170,7 +170,7 @@ def config_from_dict(d: dict, path="<config>") -> TrainConfig:
 
 
 def _check(cfg: TrainConfig, path) -> None:
-    from .models import Arch
+    from .models import Arch  # torch: a config is read and checked without it until an Arch is needed
 
     n = cfg.n_experts
     if not isinstance(n, int) or n < 1 or n & (n - 1):

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_D_MAX, RHO_S_MAX, Rig, lumitexel_basis, shading_frame
+from .models import parameter_features
 
 ALPHA_REDRAW = 0.35
 """Both alphas are redrawn while both exceed this (Kang et al.)."""
@@ -137,8 +138,6 @@ class Sampler:
 
     def features(self, b: "Batch"):
         """(N, 13) :func:`~svbrdf_tool.training.models.parameter_features` of a batch."""
-        from .models import parameter_features
-
         return parameter_features(b.position_mm, b.normal, b.tangent, b.ax, b.ay, b.rho_d, b.rho_s,
                                   self.half_size_mm.to(b.position_mm.device))
 

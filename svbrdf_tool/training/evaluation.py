@@ -23,12 +23,10 @@ runs that did not happen are listed as such -- never filled in.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from ..device import load_device
@@ -177,10 +175,11 @@ def _cell(results, method, k, key="val_loss"):
 
 def write_doc(summary: dict, doc_path: Path, pattern_counts, ablation_patterns) -> None:
     """docs/evaluation.md-style page + ``<stem>_loss.png`` beside it."""
+    # matplotlib is optional (the train extra): only the comparison's figure needs it
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"): no display is needed
 
     res = summary["results"]
     n = summary["n_experts"]

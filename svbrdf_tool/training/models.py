@@ -26,7 +26,7 @@ Shapes: N texels, K physical patterns, L LEDs, G LED groups, D latent size, n ex
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch

@@ -21,7 +21,6 @@ import os
 import platform
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -34,10 +33,12 @@ from ..patterns import patterns_sha256, save_patterns
 from ..progress import Progress
 from ..schema import read_json
 from .checkpoint import load_checkpoint, save_checkpoint, save_trained_model, write_json_atomic
-from .config import TrainConfig, arch_kwargs
+from .config import TrainConfig, arch_kwargs, config_from_dict
 from .data import Sampler, ValidationSet
+from .gating_stats import gating_statistics
 from .losses import ae_loss, eq3_terms, moe_loss, output_columns
 from .models import Arch, CaptureNet, LatentAutoencoder, export_weights, parameter_count
+from .pca import pca_patterns
 
 LOSS_FIELDS = ["phase", "step", "wall_s", "loss", "loss_d", "loss_s"]
 VAL_FIELDS = ["phase", "step", "wall_s", "val_loss", "val_d", "val_s", "val_weighted"]
@@ -124,10 +125,11 @@ class CsvLog:
 
 def plot_losses(run_dir: Path) -> Path:
     """``loss_curve.png``: training loss (smoothed) and validation loss per phase, log scale."""
+    # matplotlib is optional (the train extra): only the loss curve needs it
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"): no display is needed
 
     run_dir = Path(run_dir)
     tr = CsvLog(run_dir / "losses.csv", LOSS_FIELDS).rows()
@@ -233,8 +235,6 @@ def _set_rng_state(st: dict, gen: torch.Generator) -> None:
 
 
 def _cfg_of(d: dict, where):
-    from .config import config_from_dict
-
     return config_from_dict(d, where)
 
 
@@ -544,8 +544,6 @@ class Trainer:
 
     def initial_patterns(self):
         if self.cfg.patterns == "pca" or self.cfg.pattern_init == "pca":
-            from .pca import pca_patterns
-
             gen = torch.Generator(device=self.torch_device).manual_seed(self.cfg.seed * 1000 + 3)
             return torch.as_tensor(pca_patterns(self.sampler, self.cfg.n_patterns, gen))
         return None
@@ -617,8 +615,6 @@ class Trainer:
     # -- outputs ---------------------------------------------------------------
 
     def finish(self, model: CaptureNet, ae_info: dict, main_info: dict) -> dict:
-        from .gating_stats import gating_statistics
-
         cfg = self.cfg
         patterns = model.patterns.numpy()
         sha = save_patterns(self.out / "patterns.npy", patterns)

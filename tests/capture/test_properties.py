@@ -39,6 +39,7 @@ def tree(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(rel=st.one_of(PATHS, st.text(max_size=30)))
 def test_resolve_inside_never_escapes(tree, rel):
@@ -67,6 +68,7 @@ def valid_scan(tmp_path_factory):
     return d, doc
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_manifest_mutations_fail_cleanly(valid_scan, data):

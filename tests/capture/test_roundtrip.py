@@ -44,6 +44,8 @@ from svbrdf_tool.io.images import write_tiff16
 from svbrdf_tool.patterns import save_patterns
 from svbrdf_tool.physics import Rig, lumitexel_basis
 
+pytestmark = pytest.mark.slow  # every test here shares a fixture of several seconds (README.md, 'Tests and benchmarks')
+
 RES = 48
 N_PATTERNS = 4
 EXPOSURES_S = (1.0, 0.25)  # scaled below so the longer frame peaks at 0.8 of full scale

@@ -27,6 +27,7 @@ def test_farthest_point_subset_is_deterministic_and_spread():
     assert farthest_point_subset(p, 5000).size == 2000
 
 
+@pytest.mark.slow
 def test_neighbour_table_is_sorted_by_distance(positions):
     tables = LedTables.build(positions, 9)
     pos = np.asarray(positions, float)
@@ -38,6 +39,7 @@ def test_neighbour_table_is_sorted_by_distance(positions):
     assert interior.mean() > 0.9
 
 
+@pytest.mark.slow
 def test_candidates_are_the_coarse_subset_and_a_window_around_the_peak(positions):
     tables = LedTables.build(positions, 48)
     pos = np.asarray(positions, float)
@@ -64,6 +66,7 @@ def test_windows_list_every_led_within_the_radius():
     assert w.radius_mm > 0
 
 
+@pytest.mark.slow
 def test_tables_are_cached_per_layout_and_k(positions):
     a = led_tables(positions)
     assert a.neighbours.shape[1] == CORE_NEIGHBOURS

@@ -33,6 +33,7 @@ def test_box_lsq_2_matches_scipy(upper):
         assert cost(x[i]) <= cost(ref) + ATOL_QP * max(1.0, cost(ref))
 
 
+@pytest.mark.slow
 def test_rgb_albedo_recovery_is_exact_without_noise(rig32, rig64):
     p = random_materials(48, seed=41)
     rng = np.random.default_rng(2)

@@ -22,6 +22,7 @@ def case(rig32, rig64):
     return p, layout, group_basis(rig32, layout, p["pos"])
 
 
+@pytest.mark.slow
 def test_noise_free_normal_and_albedo_are_exact(rig32, rig64, case):
     p, layout, (A, u, cone) = case
     dg, _ = render(rig64, p)
@@ -31,6 +32,7 @@ def test_noise_free_normal_and_albedo_are_exact(rig32, rig64, case):
     np.testing.assert_allclose(fit.rho_d, p["rho_d"], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_table_interpolates_group_basis(rig32, case):
     p, layout, (A, u, cone) = case
     table = GroupBasisTable.build(rig32, layout, (-100, -100), (100, 100), 0.0, 10.0)
@@ -42,6 +44,7 @@ def test_table_interpolates_group_basis(rig32, case):
     assert np.all(ct + 1e-9 >= cone - np.radians(angle_deg(ut, u)))
 
 
+@pytest.mark.slow
 def test_table_fit_matches_exact_fit(rig32, rig64, case):
     p, layout, _ = case
     dg, _ = render(rig64, p)
@@ -50,6 +53,7 @@ def test_table_fit_matches_exact_fit(rig32, rig64, case):
     assert angle_deg(fit.normal, p["normal"]).max() < TOL_TABLE_DEG
 
 
+@pytest.mark.slow
 def test_table_grows_by_reusing_nodes(rig32, case):
     _, layout, _ = case
     small = GroupBasisTable.build(rig32, layout, (-50, -50), (0, 0), 0.0, 10.0)
@@ -58,6 +62,7 @@ def test_table_grows_by_reusing_nodes(rig32, case):
     np.testing.assert_array_equal(grown.values, fresh.values)
 
 
+@pytest.mark.slow
 def test_noisy_normal_error_matches_its_covariance(rig32, rig64, case):
     """2 % noise: the error is ~0.07 degrees, and the reported covariance predicts it."""
     p, layout, (A, u, cone) = case
@@ -71,6 +76,7 @@ def test_noisy_normal_error_matches_its_covariance(rig32, rig64, case):
     np.testing.assert_allclose(np.median(np.abs(fit.rho_d / p["rho_d"] - 1)), 0.0015, atol=0.0015)
 
 
+@pytest.mark.slow
 def test_rho_d_at_a_given_normal(rig32, rig64, case):
     """Exact on noise-free data at the true normal; with 2 % noise and a better normal than the diffuse fit's
     (the lobe fit's, here the truth), one unknown per texel beats the 3-unknown solve's albedo."""

@@ -75,6 +75,7 @@ def test_accuracy_with_2_percent_noise(noisy_fit, truth, record_property):
     assert np.percentile(e["normal"], 90) <= 1.0
 
 
+@pytest.mark.slow
 def test_accuracy_with_restricted_spread_candidates(rig32, rig64, truth):
     """``candidates="coarse-window"`` (what --sparse-leds decodes) meets the same targets on synthetic lumitexels."""
     dg, sp = render(rig64, truth, noise=NOISE, seed=52)
@@ -102,6 +103,7 @@ def test_output_is_canonical(noisy_fit):
     assert 0.01 < np.median(r.residual_rms) < 0.04
 
 
+@pytest.mark.slow
 def test_accurate_preset_is_more_accurate(rig32, rig64, truth, noisy_fit):
     """The polishing stage on every lit LED lowers the errors on independent per-LED noise."""
     sub = {k: v[:120] for k, v in truth.items()}
@@ -224,6 +226,7 @@ def test_no_signal(rig32):
     assert np.all(np.isfinite(r.normal)) and np.all(r.rho_d_gray == 0) and np.all(r.rho_s_gray == 0)
 
 
+@pytest.mark.slow
 def test_workers_give_the_same_result(rig32, rig64, truth):
     sub = {k: v[:96] for k, v in truth.items()}
     dg, sp = render(rig64, sub, noise=NOISE, seed=68)
@@ -257,6 +260,7 @@ def test_bad_input_is_an_input_error(rig32):
         fit_lumitexels(rig32, np.zeros((2, 3)), np.zeros((2, G)), np.zeros((2, L)), np.zeros((2, 5, 3)), np.zeros((4, L)))
 
 
+@pytest.mark.slow
 def test_concurrent_calls_from_threads(rig32, rig64, truth):
     """One call per thread (the library API's promise): the same results as one after another."""
     import threading
@@ -295,6 +299,7 @@ def test_small_device_and_empty_input():
     assert np.median(e["normal"]) < 0.1 and np.median(e["alpha"]) < 0.02
 
 
+@pytest.mark.slow
 def test_a_dead_worker_is_an_error_not_a_hang():
     """A pool worker killed from outside (as by the OOM killer) ends the call with one SvbrdfError; the next call works."""
     import os
@@ -343,6 +348,7 @@ def test_a_dead_worker_is_an_error_not_a_hang():
         shutdown_pool()
 
 
+@pytest.mark.slow
 def test_pool_workers_all_start_single_threaded(monkeypatch):
     """Every worker starts inside single_threaded_children (one BLAS thread): read from their environments (Linux).
 
@@ -418,6 +424,7 @@ def test_a_failed_call_does_not_hang_another_thread_sharing_the_pool():
         shutdown_pool()
 
 
+@pytest.mark.slow
 def test_ctrl_c_while_the_pool_starts_leaves_no_worker(monkeypatch):
     """A KeyboardInterrupt between two worker starts ends the worker already started (it would wait at the barrier).
 

@@ -11,6 +11,7 @@ from svbrdf_tool.fitting.synthetic import render
 from svbrdf_tool.physics.sampling import random_materials
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("restrict", [False, True], ids=["all-leds", "coarse-window"])
 def test_subsets_are_nested_cover_the_lobe_and_are_deterministic(rig32, rig64, restrict):
     p = random_materials(40, seed=21)
@@ -59,6 +60,7 @@ def _dense_restricted_picks(y, tables, k_core, k, tau):
     return [set(np.flatnonzero(row)) for row in pick]
 
 
+@pytest.mark.slow
 def test_restricted_selection_matches_its_dense_definition(rig32, rig64):
     """select_leds(restrict=True) scores only each row's candidates; the picks are those of the definition."""
     p = random_materials(60, seed=23, max_tilt_deg=60.0)
@@ -84,6 +86,7 @@ def test_restricted_selection_matches_its_dense_definition(rig32, rig64):
     assert tail_picks > 0  # broad lobes: coarse LEDs outside the window are among the picks
 
 
+@pytest.mark.slow
 def test_lit_leds_takes_every_led_above_the_threshold(rig32, rig64):
     p = random_materials(30, seed=22)
     _, spec = render(rig64, p)

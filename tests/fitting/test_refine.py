@@ -59,6 +59,7 @@ def _refine(rig32, patterns, p, meas, n0, t0, ax0, ay0, cfg=RefineConfig()):
                          np.array([1.0, 10.0]))
 
 
+@pytest.mark.slow
 def test_group_moments_give_the_diffuse_measurements(rig32, rig64, patterns, scene):
     """sum over lit groups of M . n equals the all-LED diffuse measurement (groups straddling the horizon aside)."""
     p = scene
@@ -74,6 +75,7 @@ def test_group_moments_give_the_diffuse_measurements(rig32, rig64, patterns, sce
     assert np.median(np.abs(D_table - D) / np.abs(D).max(axis=(1, 2), keepdims=True)) < 1e-3
 
 
+@pytest.mark.slow
 def test_refinement_recovers_perturbed_parameters(rig32, patterns, scene):
     """Start 10 degrees off in the normal and 2x off in the alphas; measurements with 1 % noise."""
     p = scene
@@ -91,6 +93,7 @@ def test_refinement_recovers_perturbed_parameters(rig32, patterns, scene):
     assert np.all(r["residual_after"] <= r["residual_before"] + 1e-12)  # never worse at explaining the photos
 
 
+@pytest.mark.slow
 def test_exact_start_stays_exact_and_residual_is_the_noise_floor(rig32, patterns, scene):
     p = scene
     n, t, ax, ay = p["normal"], p["tangent"], p["ax"], p["ay"]

@@ -17,6 +17,8 @@ import pytest
 
 from contract_reference import reference_forward, relative_error
 
+pytestmark = pytest.mark.slow  # every test here shares a fixture of several seconds (README.md, 'Tests and benchmarks')
+
 ROOT = Path(__file__).resolve().parents[2]
 MODELS = Path(os.environ.get("SVBRDF_TEST_MODELS_DIR", ROOT / "models"))  # another folder of packages to test
 RUNS = Path(os.environ.get("SVBRDF_TEST_RUNS_DIR", ROOT / "runs"))

@@ -15,6 +15,8 @@ from svbrdf_tool.device import load_device
 from svbrdf_tool.inference.sparse import BLOCK, PROBE_STRIDE, plan_for, sparse_supported
 from svbrdf_tool.physics import Rig
 
+pytestmark = pytest.mark.slow  # every test here shares a fixture of several seconds (README.md, 'Tests and benchmarks')
+
 VALUE_RTOL = 1e-5
 
 

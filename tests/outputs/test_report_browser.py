@@ -34,6 +34,8 @@ from production._util import FAULT_RES, assert_one_line, run_cli
 from svbrdf_tool.outputs.report_html import BATCH_SUMMARY_FILE, REPORT_FILE
 from svbrdf_tool.outputs.report_viewer import MATERIAL_DATA, VIEWER_DIR, VIEWER_FILES, inlined_gltf
 
+pytestmark = pytest.mark.slow  # every test here shares a fixture of several seconds (README.md, 'Tests and benchmarks')
+
 CANVAS = "canvas.viewer"
 READY = "window.svbrdfViewer && (svbrdfViewer.ready || svbrdfViewer.error) && svbrdfViewer"
 STATE = ("({error: svbrdfViewer.error, material: svbrdfViewer.material, renders: svbrdfViewer.renders, "

@@ -20,6 +20,8 @@ import pytest
 from production._util import FAULT_RES, run_cli
 from svbrdf_tool.outputs.report_html import ASSET_DIR, BATCH_SUMMARY_FILE, REPORT_FILE, write_report_html
 
+pytestmark = pytest.mark.slow  # every test here shares a fixture of several seconds (README.md, 'Tests and benchmarks')
+
 VOID = {"img", "meta", "br", "link", "hr", "input"}
 
 

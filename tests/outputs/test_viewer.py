@@ -23,6 +23,8 @@ from outputs_util import axis_difference_deg, highlight_moments, render_gltf
 
 from svbrdf_tool.outputs import write_gltf
 
+pytestmark = pytest.mark.slow  # every test here shares a fixture of several seconds (README.md, 'Tests and benchmarks')
+
 SIZE_PX = 256
 H_M = 0.5  # camera height above the sample
 FOV_DEG = 26.0

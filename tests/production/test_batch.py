@@ -40,6 +40,7 @@ def _summary(out_root) -> dict:
     return json.loads((Path(out_root) / SUMMARY_FILE).read_text())
 
 
+@pytest.mark.slow
 def test_one_failing_scan_is_isolated_and_reported(capfd, scans, prod_model, tmp_path):
     out_root = tmp_path / "out"
     code, out, err = _batch(capfd, prod_model, out_root, *scans)
@@ -63,6 +64,7 @@ def test_one_failing_scan_is_isolated_and_reported(capfd, scans, prod_model, tmp
     assert leftovers(out_root) == []
 
 
+@pytest.mark.slow
 def test_resume_skips_finished_and_redoes_interrupted(capfd, scans, prod_model, tmp_path):
     out_root = tmp_path / "out"
     scans = scans + [scans[0].parent / "delta"]
@@ -92,6 +94,7 @@ def test_resume_skips_finished_and_redoes_interrupted(capfd, scans, prod_model, 
     assert leftovers(out_root) == []
 
 
+@pytest.mark.slow
 def test_output_listing_a_missing_file_is_redone(capfd, scans, prod_model, tmp_path):
     out_root = tmp_path / "out"
     assert _batch(capfd, prod_model, out_root, scans[0])[0] == 0
@@ -102,6 +105,7 @@ def test_output_listing_a_missing_file_is_redone(capfd, scans, prod_model, tmp_p
     assert is_complete(out_root / "alpha")
 
 
+@pytest.mark.slow
 def test_all_finished_exits_zero(capfd, scans, prod_model, tmp_path):
     out_root = tmp_path / "out"
     assert _batch(capfd, prod_model, out_root, *scans[:2])[0] == 0
@@ -149,6 +153,7 @@ def test_json_summary_on_stdout(capfd, scans, prod_model, tmp_path):
     assert [it["status"] for it in items] == ["done", "failed"]
 
 
+@pytest.mark.slow
 def test_library_api(scans, prod_model, tmp_path):
     lines = []
     items = batch(scans, tmp_path / "out", model=prod_model, resolution=FAULT_RES, workers=1, progress=False,
@@ -208,6 +213,7 @@ def test_ctrl_c_with_jobs_2_then_resume(capfd, scans, prod_model, tmp_path):
     assert all(is_complete(out_root / s.name) for s in good)
 
 
+@pytest.mark.slow
 def test_batch_killed_outright_leaves_no_worker_and_no_temp_folder(scans, prod_model, tmp_path):
     """SIGKILL of the batch process alone (no Ctrl-C, no SIGTERM: it cannot stop its workers): each worker notices
     its parent is gone, removes its temp folder and ends, instead of reconstructing on as an orphan."""

@@ -50,6 +50,7 @@ def test_two_runs_give_byte_identical_folders(prod_scan, prod_model, reference_o
     [(2, 16384, 2), (1, 256, 1), (2, 1000, 2), (1, 7, 2)],
     ids=["workers2", "chunk256-threads1", "workers2-chunk1000", "chunk7"],
 )
+@pytest.mark.slow
 def test_maps_do_not_depend_on_workers_chunk_or_threads(prod_scan, prod_model, reference_out, tmp_path, workers, chunk,
                                                         threads):
     """Against the reference (workers 1, chunk 16384, threads 2); REF_RES gives 576 texels = 3 fitting chunks,

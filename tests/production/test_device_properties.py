@@ -77,6 +77,7 @@ def _loads_or_one_line_error(path: Path):
     return dev
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(data=st.data())
 def test_any_value_anywhere(base, tmp_path, data):
@@ -93,6 +94,7 @@ EDGE_NUMBERS = st.sampled_from([2**63, -2**63 - 1, 2**70, 2**1100, -(2**1100), -
                                  float("nan"), float("inf"), float("-inf"), True, 0.5, "1"]) | st.integers() | st.floats()
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("error::RuntimeWarning")  # an absurd magnitude is refused before numpy can overflow
 @SETTINGS
 @given(data=st.data())
@@ -122,6 +124,7 @@ def test_absurd_magnitudes_are_refused_by_name(base, tmp_path, where, value, nam
         load_device(f)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(data=st.data())
 def test_keys_deleted_or_added(base, tmp_path, data):
@@ -142,6 +145,7 @@ def test_keys_deleted_or_added(base, tmp_path, data):
     _loads_or_one_line_error(f)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(data=st.data())
 def test_text_cut_or_changed(base, tmp_path, data):

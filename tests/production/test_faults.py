@@ -462,6 +462,7 @@ def test_output_is_a_folder_that_is_not_ours(bench):
     assert (bench.tmp / "photos" / "holiday.jpg").read_bytes() == b"\xff\xd8 precious"
 
 
+@pytest.mark.slow
 def test_disk_full_at_the_final_rename(bench, monkeypatch):
     def rename(src, dst):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(src))
@@ -555,6 +556,7 @@ def _interrupt(scan, model, out, workers):
                                     "--workers", workers, "-q"], watch=Path(out).parent, delay_s=1.5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_ctrl_c_with_an_earlier_output(scan_copy, prod_model, earlier_out, workers):
     before = tree_digest(earlier_out)
@@ -565,6 +567,7 @@ def test_ctrl_c_with_an_earlier_output(scan_copy, prod_model, earlier_out, worke
     assert leftovers(earlier_out.parent) == []
 
 
+@pytest.mark.slow
 def test_ctrl_c_fresh_output(scan_copy, prod_model, tmp_path):
     out = tmp_path / "fresh"
     code, err = _interrupt(scan_copy, prod_model, out, 1)

@@ -497,6 +497,7 @@ def run_and_clear(capfd, ws: Path, args, inputs, batch: bool = False, then=None)
     shutil.rmtree(ws)
 
 
+@pytest.mark.slow
 def test_fuzz_scan_folder(capfd, bases):
     """``validate`` of a mutated scan: manifest, frames, crafted TIFF headers, patterns, device files, symlinks."""
     campaign("scan", _scan_case, capfd, bases)
@@ -515,6 +516,7 @@ def _scan_case(capfd, bases, data):
                               "--workers", "1"], [scan, bases["recon"]])
 
 
+@pytest.mark.slow
 def test_fuzz_device_file(capfd, bases):
     """``device-info [--save]`` of a mutated device.json (inline arrays, or beside its .npz), or of a replaced file."""
     campaign("device", _device_case, capfd, bases)
@@ -541,6 +543,7 @@ def _device_case(capfd, bases, data):
                   then=saved_whole_or_not_at_all)
 
 
+@pytest.mark.slow
 def test_fuzz_model_card(capfd, bases):
     """``reconstruct --model`` with a mutated card.json or patterns.npy, a replaced ONNX: refused, nothing written."""
     campaign("card", _card_case, capfd, bases)
@@ -561,6 +564,7 @@ def _card_case(capfd, bases, data):
                               "--workers", "1"], [model, bases["scan"]], then=nothing_written)
 
 
+@pytest.mark.slow
 def test_fuzz_maps_folder(capfd, bases):
     """``compare``, ``relight`` or ``export-gltf`` of a maps folder with a mutated svbrdf.json, map image or symlink."""
     campaign("maps", _maps_case, capfd, bases)
@@ -580,6 +584,7 @@ def _maps_case(capfd, bases, data):
     run_and_clear(capfd, ws, args, [recon, bases["truth"]])
 
 
+@pytest.mark.slow
 def test_fuzz_batch_resume(capfd, bases):
     """``batch`` over an earlier output whose report.json (or a file it lists) is mutated: skipped or redone, the
     earlier folder untouched either way (the redo fails: the scan is not the shipped model's device)."""

@@ -143,6 +143,7 @@ def test_bilinear_lookup_at_and_between_texel_centres(mini):
     assert valid.tolist() == [True, False]
 
 
+@pytest.mark.slow
 def test_chunking_workers_and_led_skipping_do_not_change_results(mini):
     sv = uniform_svbrdf(res=8, rho_d=(0.3, 0.2, 0.1), rho_s=(1, 1, 1), ax=0.08, ay=0.25)
     pts = texel_points(sv, mini)

@@ -62,6 +62,7 @@ def test_package_is_callable_as_simulate(tmp_path):
     assert res.n_captures == 1 and (tmp_path / "s" / "scan.json").exists()
 
 
+@pytest.mark.slow
 def test_runtime_modules_import_without_torch():
     import subprocess
     import sys

@@ -22,6 +22,7 @@ def test_sparse_last_layer_equals_dense_columns():
     torch.testing.assert_close(mlp(x, cols), mlp(x)[:, cols], rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_output_columns_make_an_unbiased_specular_sum():
     """The weighted sparse sum's mean over draws is the dense sum (the lobe set is exact, the rest sampled)."""
     gen = torch.Generator().manual_seed(1)
@@ -104,6 +105,7 @@ def test_ae_phase_then_ae_from(tmp_path):
     assert "--phase ae" in card["phases"]["ae"]["command"]
 
 
+@pytest.mark.slow
 def test_ae_from_refuses_another_autoencoder(tmp_path):
     ae_dir = tmp_path / "ae"
     cli.main(["train", "--config", "tiny", "--out", str(ae_dir), "--phase", "ae", "--quiet"], standalone_mode=False)

@@ -121,6 +121,7 @@ def test_seed_determinism(tmp_path):
     assert np.array_equal(np.load(tmp_path / "s0" / "patterns.npy"), np.load(tmp_path / "s0b" / "patterns.npy"))
 
 
+@pytest.mark.slow
 def test_refuses_nonempty_out_and_changed_config(tmp_path):
     cfg = _small()
     train(cfg, tmp_path / "r", progress=False)
@@ -130,6 +131,7 @@ def test_refuses_nonempty_out_and_changed_config(tmp_path):
         train(dataclasses.replace(cfg, seed=3), tmp_path / "r", resume=True, progress=False)
 
 
+@pytest.mark.slow
 def test_resume_continues_runs_only(tmp_path):
     """--resume writes into a training run, a new folder or an empty one, never into another folder's files; the
     run keeps the command that started it and lists the resumptions after it."""
