@@ -12,6 +12,8 @@ from __future__ import annotations
 import copy
 import json
 import re
+import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -185,3 +187,40 @@ def test_npz_damaged(base, tmp_path, data):
         arrays[key] = np.zeros(shape, dtype)
         np.savez(npz, **arrays)
     _loads_or_one_line_error(tmp_path / "device.json")
+
+
+def _copy_arrays_device(base, tmp_path) -> Path:
+    src = base[0] / "arrays"
+    for name in ("device.json", "device.npz"):
+        (tmp_path / name).write_bytes((src / name).read_bytes())
+    return tmp_path / "device.npz"
+
+
+def test_found_by_fuzzing_a_damaged_archive_leaves_no_file_open(base, tmp_path, monkeypatch):
+    """np.load kept the file open when the archive's directory was damaged: a ResourceWarning on stderr later."""
+    import gc
+
+    npz = _copy_arrays_device(base, tmp_path)
+    npz.write_bytes(npz.read_bytes()[:-30])  # the end of the central directory cut off
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ResourceWarning)  # raised in the file's finalizer: unraisable
+        try:
+            load_device(tmp_path / "device.json")
+        except SvbrdfError as e:  # not kept: its traceback would keep the leaked file alive
+            assert "cannot read LED arrays" in str(e)
+        else:
+            pytest.fail("a cut archive loaded")
+        gc.collect()
+    assert not [u for u in unraisable if isinstance(u.exc_value, ResourceWarning)]
+
+
+def test_found_by_fuzzing_an_array_of_strings_is_one_line(base, tmp_path):
+    """A member of the right shape holding strings was internal error: ValueError (could not convert to float)."""
+    npz = _copy_arrays_device(base, tmp_path)
+    arrays = dict(np.load(base[0] / "arrays" / "device.npz"))
+    arrays["intensity"] = np.zeros(arrays["intensity"].shape, "<U3")
+    np.savez(npz, **arrays)
+    with pytest.raises(SvbrdfError, match=r"leds.intensity holds <U3 values, not numbers"):
+        load_device(tmp_path / "device.json")
