@@ -36,7 +36,7 @@ import numpy as np
 
 from ._version import __version__
 from .chunks import TEXEL_BYTES, TEXEL_FIELDS, ChunkResult, ChunkTotals
-from .errors import InputError
+from .errors import InputError, OutputError
 from .schema import read_json
 
 FORMAT = "svbrdf-tool/chunks"
@@ -56,15 +56,40 @@ def measurements_digest(rgb, mask) -> str:
     return h.hexdigest()
 
 
+def runtime_identity(providers, executor: str) -> str:
+    """The inference runtime a run's chunks were decoded with: ONNX Runtime's version and execution providers
+    (a CPU and a CUDA session, or two versions, may round differently in the last bit)."""
+    import onnxruntime  # already loaded with the model; imported here so that the store reads without it
+
+    return f"onnxruntime {onnxruntime.__version__}, {executor}: {', '.join(providers)}"
+
+
 def run_identity(*, measurements_sha256: str, model_sha256: str, device_fingerprint: str, patterns_sha256: str,
-                 settings: dict, n_valid: int, chunk: int) -> dict:
+                 settings: dict, n_valid: int, chunk: int, runtime: str = "") -> dict:
     """What chunks must have been computed from to be taken over: JSON-ready."""
     return json.loads(json.dumps({
         "format": FORMAT, "version": 1, "svbrdf_tool_version": __version__,
         "measurements_sha256": measurements_sha256, "model_sha256": model_sha256,
         "device_fingerprint": device_fingerprint, "patterns_sha256": patterns_sha256,
-        "settings": settings, "n_valid": int(n_valid), "chunk": int(chunk),
+        "settings": settings, "n_valid": int(n_valid), "chunk": int(chunk), "runtime": runtime,
     }))
+
+
+STORE_FILES = {RUN_FILE, RUN_FILE + ".part", PROGRESS_FILE, PROGRESS_FILE + ".part.npz",
+               *(f"{f.name}.bin" for f in TEXEL_FIELDS)}
+"""The only names a chunk store folder holds."""
+
+
+def remove_store(folder) -> None:
+    """Remove the chunk store ``folder`` (nothing when it does not exist); a folder that holds anything else is
+    refused (:class:`~svbrdf_tool.errors.OutputError`), never removed."""
+    folder = Path(folder)
+    if not folder.exists() and not folder.is_symlink():
+        return
+    if folder.is_symlink() or not folder.is_dir() or any(p.name not in STORE_FILES or not p.is_file()
+                                                         for p in folder.iterdir()):
+        raise OutputError("not a chunk store of svbrdf-tool (it holds other files): not removed", folder)
+    shutil.rmtree(folder)
 
 
 class MemoryStore:
@@ -121,7 +146,7 @@ class DiskStore:
             return store, None
         note = store._take_over()
         if note is not None:
-            shutil.rmtree(folder, ignore_errors=True)
+            remove_store(folder)
         return store, note
 
     def _take_over(self) -> str | None:
@@ -143,10 +168,15 @@ class DiskStore:
             with np.load(self.folder / PROGRESS_FILE, allow_pickle=False) as z:
                 done = int(z["done"])
                 totals = ChunkTotals.from_arrays(z)
-        except (OSError, KeyError, ValueError) as e:
+        except Exception as e:  # whatever a damaged archive raises (BadZipFile, EOFError, ...): start over
             return f"the interrupted run's progress file is unreadable ({type(e).__name__}); starting from the first chunk"
         if totals.lum_sum.shape != self.totals.lum_sum.shape or done < 0:
             return "the interrupted run's progress file does not fit this model; starting from the first chunk"
+        texels = min(done * int(self.identity.get("chunk") or 0), self.n_valid)
+        for f in TEXEL_FIELDS:  # every chunk counted as done must be on disk (a file lost or cut short reads as zeros)
+            p = self.folder / f"{f.name}.bin"
+            if not p.is_file() or p.stat().st_size < texels * f.width * np.dtype(f.dtype).itemsize:
+                return f"the interrupted run's chunks are incomplete ({p.name}); starting from the first chunk"
         self.done = self.resumed = done
         self.totals = totals
         return None

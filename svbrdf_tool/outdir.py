@@ -140,8 +140,10 @@ def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", ov
     ``keep`` names a subfolder of the temp folder that a failed run keeps for the next
     one (see the module docstring), unless it failed on bad input
     (:class:`~svbrdf_tool.errors.InputError`, :class:`~svbrdf_tool.errors.MismatchError`);
-    with ``resume`` the work an earlier run kept is moved to that subfolder first.  The
-    subfolder is never part of the output.
+    with ``resume`` the work an earlier run kept is moved to that subfolder first, and
+    goes back to ``.NAME.partial`` whatever the run fails on (a typo in ``--model`` on a
+    resumed run must not lose the earlier run's work).  The subfolder is removed just
+    before the final rename: it is never part of the output.
     """
     check_output(target, inputs)
     check_replaceable(target, marker, overwrite)
@@ -157,9 +159,10 @@ def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", ov
         raise OutputError(f"cannot write here ({e.strerror})", target.parent) from None
     lock = _lock(tmp)
     old = None
+    took = False
     try:
         if keep is not None and resume:
-            take_partial(target, keep, tmp / keep)
+            took = take_partial(target, keep, tmp / keep)
         yield tmp
         if keep is not None:
             shutil.rmtree(tmp / keep, ignore_errors=True)
@@ -170,7 +173,8 @@ def atomic_output_dir(target: str | os.PathLike, marker: str = "report.json", ov
     except BaseException as e:
         if old is not None and old.exists() and not target.exists():
             os.rename(old, target)  # the swap failed half-way: put the earlier output back
-        if keep is not None and (tmp / keep).is_dir() and not isinstance(e, (InputError, MismatchError)):
+        # bad input leaves nothing of this run, but what it took over from an earlier one goes back
+        if keep is not None and (tmp / keep).is_dir() and (took or not isinstance(e, (InputError, MismatchError))):
             keep_partial(tmp / keep, target)
         shutil.rmtree(tmp, ignore_errors=True)
         _unlock(lock)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -30,7 +29,7 @@ import numpy as np
 from . import capture
 from .capture.ingest import physical_memory_bytes
 from .chunks import CHUNK_QUANTUM, TEXEL_BYTES, TEXEL_FIELDS, ChunkProcessor, ChunkTotals, aligned_chunk, chunk_slices, limit_normals
-from .chunkstore import DiskStore, MemoryStore, measurements_digest, run_identity
+from .chunkstore import DiskStore, MemoryStore, measurements_digest, remove_store, run_identity, runtime_identity
 from .dist import run_chunks
 from .errors import InputError, OutputError
 from .fitting import FitConfig
@@ -297,9 +296,9 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
         identity = run_identity(measurements_sha256=measurements_digest(meas.rgb, mask),
                                 model_sha256=net.card["onnx"]["sha256"], device_fingerprint=device.fingerprint,
                                 patterns_sha256=meas.patterns_sha256, settings=cfg.map_settings(), n_valid=n_valid,
-                                chunk=cfg.chunk)
-        if not resume and Path(store_dir).exists():
-            shutil.rmtree(store_dir)
+                                chunk=cfg.chunk, runtime=runtime_identity(net.providers, executor))
+        if not resume:
+            remove_store(store_dir)
         store, note = DiskStore.open(store_dir, identity, n_valid, n_experts, device.n_leds)
         if note:
             warnings.append(note)
@@ -468,11 +467,12 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, config: ReconstructConf
             report["materials"] = write_materials(svbrdf, tmp, texture_size)
             report["material_texture_size"] = reduced_size(svbrdf.resolution, texture_size)
             report["timings_s"]["write_materials"] = round(time.perf_counter() - t0, 4)
-        shutil.rmtree(store_dir, ignore_errors=True)  # the maps are written: the chunks are no part of the output
         t0 = time.perf_counter()
         write_report_html(tmp, report, svbrdf=svbrdf, scan_dir=scan_dir, pending=("report.json",))
         report["timings_s"]["write_report_html"] = round(time.perf_counter() - t0, 4)
-        report["outputs"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) + ["report.json"]
+        # the chunks stay until the final rename (a Ctrl-C here keeps them), and are no part of the output
+        report["outputs"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*")
+                                   if p.is_file() and p.relative_to(tmp).parts[0] != CHUNKS_DIR) + ["report.json"]
         write_json(tmp / "report.json", report)
     return Path(out_dir)
 

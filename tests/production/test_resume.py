@@ -143,7 +143,8 @@ def _fake_result(n: int, n_experts: int, n_leds: int, seed: int):
 def test_disk_store_takes_over_only_chunks_of_the_same_identity(tmp_path):
     from svbrdf_tool.chunkstore import DiskStore, MemoryStore
 
-    ident = {"format": "svbrdf-tool/chunks", "measurements_sha256": "a" * 64, "settings": {"resolution": 32}}
+    ident = {"format": "svbrdf-tool/chunks", "measurements_sha256": "a" * 64, "settings": {"resolution": 32},
+             "chunk": 256}
     results = [_fake_result(n, 4, 10, seed) for seed, n in enumerate((256, 256, 100))]
     whole = MemoryStore(612, 4, 10)
     for i, res in enumerate(results):
@@ -196,6 +197,7 @@ def test_too_little_memory_is_refused_before_any_pixel_is_read(capfd, prod_scan,
     import svbrdf_tool.reconstruct as rec
 
     monkeypatch.setattr(rec, "physical_memory_bytes", lambda: 16 << 30)
+    monkeypatch.setattr(rec, "check_disk", lambda *a, **k: None)  # whatever this machine's disk holds
     monkeypatch.setattr(capture, "ingest", lambda *a, **k: pytest.fail("pixels were read"))
     code, _, err = run_cli(capfd, "reconstruct", prod_scan, "-o", tmp_path / "out", "--model", prod_model,
                            "--resolution", 8192, "-q")
@@ -205,3 +207,72 @@ def test_too_little_memory_is_refused_before_any_pixel_is_read(capfd, prod_scan,
     assert str(prod_scan) in line
     assert not (tmp_path / "out").exists() and leftovers(tmp_path) == []
     assert rec.memory_needed(1024, 12) < 3 << 30 < rec.memory_needed(2048, 12)
+
+
+def _two_stored_chunks(folder: Path) -> dict:
+    from svbrdf_tool.chunkstore import DiskStore
+
+    ident = {"format": "svbrdf-tool/chunks", "settings": {"resolution": 32}, "chunk": 256}
+    store, _ = DiskStore.open(folder, ident, 612, 4, 10)
+    for i in range(2):
+        store.write(i, 256 * i, _fake_result(256, 4, 10, i))
+    store.close()
+    return ident
+
+
+@pytest.mark.parametrize("damage", ["file lost", "file cut", "progress garbled", "progress empty"])
+def test_an_incomplete_store_is_not_taken_over(tmp_path, damage):
+    """Chunks counted as done whose data is missing would read back as zeros: the run starts over instead."""
+    from svbrdf_tool.chunkstore import DiskStore
+
+    folder = tmp_path / "c"
+    ident = _two_stored_chunks(folder)
+    if damage == "file lost":
+        (folder / "normal.bin").unlink()
+    elif damage == "file cut":
+        with open(folder / "residual.bin", "r+b") as f:
+            f.truncate(256 * 2 * 4 * 2 - 1)
+    else:
+        (folder / "progress.npz").write_bytes(b"" if damage == "progress empty" else b"PK\x03\x04 not a zip")
+    store, note = DiskStore.open(folder, ident, 612, 4, 10)
+    assert store.done == 0 and note is not None and "starting from the first chunk" in note and "\n" not in note
+    assert not folder.exists()
+
+
+def test_only_a_chunk_store_is_removed(tmp_path):
+    from svbrdf_tool.chunkstore import remove_store
+    from svbrdf_tool.errors import OutputError
+
+    folder = tmp_path / "c"
+    _two_stored_chunks(folder)
+    (folder / "notes.txt").write_text("mine")
+    with pytest.raises(OutputError, match="not a chunk store"):
+        remove_store(folder)
+    assert (folder / "notes.txt").is_file() and (folder / "normal.bin").is_file()
+    (folder / "notes.txt").unlink()
+    remove_store(folder)
+    assert not folder.exists()
+    remove_store(folder)  # nothing there: nothing to do
+
+
+def test_run_refuses_a_store_folder_holding_other_files(prod_scan, prod_model):
+    """``run(store_dir=...)`` of the library given a scan folder by mistake: refused, the scan untouched."""
+    from svbrdf_tool.errors import OutputError
+    from svbrdf_tool.reconstruct import run
+
+    before = tree_digest(prod_scan)
+    with pytest.raises(OutputError, match="not a chunk store"):
+        run(prod_scan, prod_model, store_dir=prod_scan, resolution=16, workers=1, progress=False)
+    assert tree_digest(prod_scan) == before
+
+
+def test_bad_input_on_a_resumed_run_keeps_the_earlier_runs_chunks(capfd, prod_scan, tmp_path):
+    """--resume with a typo in --model: one line, and the kept chunks of the earlier run are still there."""
+    out = tmp_path / "out"
+    partial = tmp_path / ".out.partial"
+    _two_stored_chunks(partial)
+    before = tree_digest(partial)
+    code, _, err = run_cli(capfd, *_args(prod_scan, tmp_path / "no-such-model", out, "--resume"))
+    assert_one_line(code, err, "no-such-model")
+    assert tree_digest(partial) == before
+    assert not out.exists() and leftovers(tmp_path) == []
