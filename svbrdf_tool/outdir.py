@@ -76,6 +76,14 @@ def stale_temp_folders(target: str | os.PathLike) -> list[Path]:
     return out
 
 
+def _mtime(p: Path) -> int:
+    """Modification time in ns; -1 for a folder another process has just removed (no error)."""
+    try:
+        return p.stat().st_mtime_ns
+    except OSError:
+        return -1
+
+
 def take_partial(target: str | os.PathLike, keep: str, into: Path) -> bool:
     """Move the work an interrupted run left for ``target`` to ``into``; True if there was some.
 
@@ -85,15 +93,22 @@ def take_partial(target: str | os.PathLike, keep: str, into: Path) -> bool:
     found = False
     partial = partial_dir(target)
     if partial.is_dir() and not partial.is_symlink():
-        os.rename(partial, into)
-        found = True
-    stale = sorted(stale_temp_folders(target), key=lambda p: p.stat().st_mtime_ns)
+        found = _moved(partial, into)
+    stale = sorted(stale_temp_folders(target), key=_mtime)
     for p in reversed(stale):
         if not found and (p / keep).is_dir():
-            os.rename(p / keep, into)
-            found = True
+            found = _moved(p / keep, into)
         shutil.rmtree(p, ignore_errors=True)
     return found
+
+
+def _moved(source: Path, into: Path) -> bool:
+    """Rename ``source`` to ``into``; False when another process took or removed it first."""
+    try:
+        os.rename(source, into)
+    except FileNotFoundError:
+        return False
+    return True
 
 
 def salvage_temp_folders(root: str | os.PathLike, keep: str) -> None:
@@ -107,9 +122,9 @@ def salvage_temp_folders(root: str | os.PathLike, keep: str) -> None:
             if fd is not None:
                 _unlock(fd)
                 stale.append(p)
-    for p in sorted(stale, key=lambda p: p.stat().st_mtime_ns, reverse=True):
+    for p in sorted(stale, key=_mtime, reverse=True):
         partial = partial_dir(root / p.name[1:].rsplit(".tmp-", 1)[0])
-        if (p / keep).is_dir() and not (partial.exists() and partial.stat().st_mtime_ns >= (p / keep).stat().st_mtime_ns):
+        if (p / keep).is_dir() and not (partial.exists() and _mtime(partial) >= _mtime(p / keep)):
             keep_partial(p / keep, partial.parent / partial.name[1:-len(PARTIAL_SUFFIX)])
         shutil.rmtree(p, ignore_errors=True)
 
