@@ -380,9 +380,10 @@ CHUNKS_DIR = "chunks"
 """The subfolder of the output's temp folder that holds the completed chunks (:mod:`svbrdf_tool.chunkstore`);
 kept for ``resume`` when a run is interrupted (:mod:`svbrdf_tool.outdir`), never part of the output."""
 
-OUTPUT_BYTES_PER_TEXEL = 160
+OUTPUT_BYTES_PER_TEXEL = 166
 """An upper bound of the output folder's bytes per texel: the EXR maps uncompressed (20 float32 channels,
-80 bytes), the mask and previews (16), the glTF/USD textures (at most 64 at the texture size of the maps)."""
+80 bytes), the mask and previews (16), the glTF/USD textures (at most 64 at the texture size of the maps),
+the full-resolution expert and residual pictures of ``viz/`` (6)."""
 FIXED_OUTPUT_BYTES = 256 << 10
 """Besides the per-texel figure: report.json, svbrdf.json, report.html, the gating pictures' legends and the
 file system's own use (a 16² output without materials is about 150 kB)."""
@@ -399,7 +400,7 @@ def disk_needed(resolution: int, materials: bool = True) -> int:
     every texel and the output folder, uncompressed), before it starts.
 
     >>> round(disk_needed(1024) / 2**20), round(disk_needed(8192) / 2**30, 1)
-    (237, 14.8)
+    (243, 15.1)
     """
     per_texel = TEXEL_BYTES + OUTPUT_BYTES_PER_TEXEL - (0 if materials else 64)
     return int(resolution) ** 2 * per_texel + FIXED_OUTPUT_BYTES + (_viewer_bytes() if materials else 0)

@@ -185,10 +185,10 @@ def test_too_little_disk_is_refused_before_any_work(capfd, prod_scan, prod_model
     monkeypatch.setattr(rec, "run", lambda *a, **k: pytest.fail("work started"))
     code, _, err = run_cli(capfd, "reconstruct", prod_scan, "-o", tmp_path / "out", "--model", prod_model,
                            "--resolution", 8192, "-q")
-    line = assert_one_line(code, err, "8192x8192", "no space left on device", "needs up to 14.75", "GiB", "0.00 GiB free")
+    line = assert_one_line(code, err, "8192x8192", "no space left on device", "needs up to 15.13", "GiB", "0.00 GiB free")
     assert str(tmp_path) in line
     assert not (tmp_path / "out").exists() and leftovers(tmp_path) == []
-    assert round(rec.disk_needed(8192) / 2**30, 1) == 14.8
+    assert round(rec.disk_needed(8192) / 2**30, 1) == 15.1
 
 
 def test_too_little_memory_is_refused_before_any_pixel_is_read(capfd, prod_scan, prod_model, tmp_path, monkeypatch):
