@@ -80,7 +80,7 @@ def mini_inputs(tiny_model_dir, mini_scan_dir):
 
 
 def test_infer_sparse_matches_the_full_network(mini_inputs):
-    from svbrdf_tool.reconstruct import ChunkProcessor
+    from svbrdf_tool.chunks import ChunkProcessor
 
     net, rig, gray, pos = mini_inputs
     proc = ChunkProcessor(net, rig, np.zeros((net.n_patterns, net.n_leds)), net.n_experts, sparse=True)
@@ -112,7 +112,7 @@ def test_infer_sparse_matches_the_full_network(mini_inputs):
 
 def test_infer_sparse_rows_do_not_depend_on_the_chunk(mini_inputs):
     """Blocks are the chunk's 256-texel runs: a chunk starting at a block boundary gives the same values."""
-    from svbrdf_tool.reconstruct import ChunkProcessor
+    from svbrdf_tool.chunks import ChunkProcessor
 
     net, rig, gray, pos = mini_inputs
     proc = ChunkProcessor(net, rig, np.zeros((net.n_patterns, net.n_leds)), net.n_experts, sparse=True)
@@ -125,7 +125,7 @@ def test_infer_sparse_rows_do_not_depend_on_the_chunk(mini_inputs):
 
 
 def test_all_leds_switch(mini_inputs):
-    from svbrdf_tool.reconstruct import ChunkProcessor
+    from svbrdf_tool.chunks import ChunkProcessor
 
     net, rig, gray, pos = mini_inputs
     proc = ChunkProcessor(net, rig, np.zeros((net.n_patterns, net.n_leds)), net.n_experts, sparse=False)
@@ -136,7 +136,7 @@ def test_the_restricted_fit_sees_the_same_lumitexels(mini_inputs):
     """Fit on the sparse outputs = fit on the full outputs with the same restricted candidates (last-bit differences
     of the gathered columns aside: the fit can amplify them on ill-conditioned texels, hence percentiles)."""
     from svbrdf_tool.fitting import FitConfig, fit_lumitexels
-    from svbrdf_tool.reconstruct import ChunkProcessor
+    from svbrdf_tool.chunks import ChunkProcessor
 
     net, rig, gray, pos = mini_inputs
     proc = ChunkProcessor(net, rig, np.zeros((net.n_patterns, net.n_leds)), net.n_experts, sparse=True)
