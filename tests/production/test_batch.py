@@ -244,3 +244,18 @@ def test_reconstruct_options_pass_through(capfd, scans, prod_model, tmp_path):
     np.save(wrong, np.zeros((2, 3), np.float32))
     code, out, err = _batch(capfd, prod_model, tmp_path / "out2", scans[0], extra=("--patterns", wrong))
     assert code == 1 and "wrong.npy" in err and "Traceback" not in err
+
+
+def test_jobs_that_would_not_fit_in_memory_together_are_refused(capfd, scans, prod_model, tmp_path, monkeypatch):
+    """Each job checks its own memory as if alone: the batch checks --jobs of them together, before any work."""
+    import svbrdf_tool.batch as batch_module
+    from svbrdf_tool.capture import load_scan
+    from svbrdf_tool.reconstruct import memory_needed
+
+    one = memory_needed(4096, load_scan(scans[0]).n_patterns)
+    monkeypatch.setattr(batch_module, "physical_memory_bytes", lambda: int(2.5 * one))  # room for two, not three
+    out_root = tmp_path / "out"
+    code, _, err = run_cli(capfd, "batch", *scans, "-o", out_root, "--model", prod_model, "--resolution", 4096,
+                           "--jobs", 3, "-q")
+    assert_one_line(code, err, "--jobs 3 at 4096x4096", "fewer --jobs")
+    assert not any(p.name not in (".", "..") for p in out_root.iterdir() if not p.name.startswith("."))
