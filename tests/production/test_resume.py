@@ -276,3 +276,34 @@ def test_bad_input_on_a_resumed_run_keeps_the_earlier_runs_chunks(capfd, prod_sc
     assert_one_line(code, err, "no-such-model")
     assert tree_digest(partial) == before
     assert not out.exists() and leftovers(tmp_path) == []
+
+
+def test_every_setting_the_maps_depend_on_is_in_the_run_identity():
+    """A resumed run takes chunks over only when nothing the maps depend on differs: each such setting must be in
+    the identity (workers, threads and pipelining are not: the maps do not depend on them, test_determinism.py)."""
+    from dataclasses import fields, replace
+
+    from svbrdf_tool.fitting import FitConfig
+    from svbrdf_tool.reconstruct import ReconstructConfig
+
+    base = ReconstructConfig()
+    changed = {"resolution": 512, "chunk": 4096, "sparse": not base.sparse, "refine": not base.refine,
+               "fit": FitConfig.accurate()}
+    names = {f.name for f in fields(ReconstructConfig)}
+    assert set(changed) | {"workers", "threads", "pipelined"} == names, "a new setting: say whether the maps depend on it"
+    for name, value in changed.items():
+        assert replace(base, **{name: value}).map_settings() != base.map_settings(), name
+    for name in ("workers", "threads", "pipelined"):
+        other = {"workers": 7, "threads": 5, "pipelined": not base.pipelined}[name]
+        assert replace(base, **{name: other}).map_settings() == base.map_settings(), name
+
+
+def test_the_run_identity_names_the_inputs():
+    from svbrdf_tool.chunkstore import run_identity
+
+    args = dict(measurements_sha256="m", model_sha256="a", device_fingerprint="d", patterns_sha256="p",
+                settings={"resolution": 64}, n_valid=10, chunk=256, runtime="onnxruntime x")
+    ident = run_identity(**args)
+    for key, other in (("measurements_sha256", "m2"), ("model_sha256", "b"), ("device_fingerprint", "e"),
+                       ("patterns_sha256", "q"), ("n_valid", 11), ("chunk", 512), ("runtime", "onnxruntime y")):
+        assert run_identity(**dict(args, **{key: other})) != ident, key
