@@ -166,7 +166,7 @@ def batch(
         ``ray`` sends tiles of texels of each scan to Ray actors that hold the
         ONNX session (see :mod:`svbrdf_tool.dist`); ``address`` names the cluster.
     reconstruct_kwargs
-        Passed to :func:`svbrdf_tool.reconstruct.reconstruct` (resolution, chunk, ...).
+        Passed to :func:`svbrdf_tool.reconstruct.reconstruct_to_folder` (resolution, chunk, ...).
     """
     scans = [str(s) for s in scans]
     if not scans:
@@ -185,8 +185,8 @@ def batch(
         if is_complete(Path(o)):
             items[i] = BatchItem(s, o, "skipped")
         else:
-            # redone from scratch; an incomplete earlier output of ours (it holds a report.json)
-            # is replaced atomically once the new one is complete, and any other folder at that
+            # resumed from the chunks an interrupted run kept (else redone); an incomplete earlier output of ours
+            # (it holds a report.json) is replaced atomically once the new one is complete, and any other folder at that
             # path (not ours: a scan, user data) is refused by atomic_output_dir, never deleted
             todo.append(i)
     kwargs = dict(reconstruct_kwargs, model=model, progress=progress and jobs == 1)

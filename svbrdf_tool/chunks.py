@@ -5,8 +5,8 @@ chunk of valid texels (gray measurements, positions, RGB measurements) into a
 :class:`ChunkResult`: the fitted parameters of each texel and the chunk's sums for the
 report and the gating pictures.  :class:`ChunkTotals` adds those sums up over the
 chunks, in chunk order.  The local executor (:func:`svbrdf_tool.reconstruct.reconstruct`)
-and the Ray actors (:mod:`svbrdf_tool.dist`) both use this module; neither imports
-the other.
+and the Ray actors (:mod:`svbrdf_tool.dist`) both use this module; dist does not
+import reconstruct.
 
 Chunks start at multiples of :data:`CHUNK_QUANTUM` valid texels, so every texel sees
 the same batches whatever the chunk size, the worker count or the executor, and the

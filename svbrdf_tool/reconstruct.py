@@ -5,8 +5,10 @@ also writes the output folder of docs/design.md section 4 (maps, previews, viz,
 materials, report.json) atomically.  The CLI command ``svbrdf-tool
 reconstruct`` calls the latter.
 
-Memory is bounded by the chunk: decoded lumitexels exist for one chunk of
-texels at a time (``chunk`` rows x 12,288 LEDs x 4 bytes, 0.4 GB at the default 8,192).
+Decoded lumitexels exist for one chunk of texels at a time (``chunk`` rows x 12,288 LEDs
+x 4 bytes, 0.4 GB at the default 8,192, twice when pipelined); the measurements and the
+assembled maps are held whole, so memory grows with the resolution (:func:`memory_needed`,
+checked before any pixel is read).
 The chunk processing lives in :mod:`svbrdf_tool.chunks`, the completed chunks in a store
 (:mod:`svbrdf_tool.chunkstore`: on disk in the output's temp folder for
 :func:`reconstruct_to_folder`, so that ``resume`` continues an interrupted run), the
@@ -82,7 +84,8 @@ class ReconstructConfig:
     resolution: int = 1024
     """Texture resolution R (texels per side)."""
     chunk: int = 8192
-    """Texels per inference/fitting chunk (a multiple of :data:`CHUNK_QUANTUM`); bounds memory."""
+    """Texels per inference/fitting chunk (a multiple of :data:`CHUNK_QUANTUM`); bounds the decoded lumitexels'
+    memory (2 x chunk x LEDs x 4 bytes), not the rest (:func:`memory_needed`)."""
     workers: int = 2
     """Fitting processes (one thread each)."""
     threads: int = 2

@@ -37,8 +37,8 @@ STAGES = (
 )
 STAGE_OF = {part: i for i, (_, parts) in enumerate(STAGES) for part in parts}
 COMMENTED_STAGES = {name for name, _ in STAGES} - {"cli"}
-"""Every stage but the command line, whose subcommands import the library when they run (``svbrdf-tool --help``
-and the start of every command stay fast; docs/design.md section 6)."""
+"""Every stage but the command line, whose subcommands import what they run only when they run (docs/design.md
+section 6)."""
 
 
 def _modules() -> dict[str, tuple[Path, bool]]:

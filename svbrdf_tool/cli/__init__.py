@@ -76,7 +76,7 @@ def main(argv=None):
         click.echo(f"error: {e}", err=True)
         sys.exit(2)
     except MemoryError:
-        click.echo("error: out of memory (try a smaller --chunk)", err=True)
+        click.echo("error: out of memory (try a lower --resolution or a smaller --chunk)", err=True)
         sys.exit(2)
     except Exception as e:  # an internal bug: one line unless debugging
         if os.environ.get("SVBRDF_TOOL_DEBUG"):

@@ -53,8 +53,8 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
     """Reconstruct the anisotropic GGX SVBRDF of SCAN_DIR into OUT.
 
     Ingests the HDR capture stack, runs the gated network in chunks, fits GGX per
-    texel, and writes maps/, previews/, viz/, material.gltf, material.usda and
-    report.json.
+    texel, and writes maps/, previews/, viz/, material.gltf, material.usda,
+    report.json and report.html (with its pictures in report/).
     """
     from ..reconstruct import FIT_PRESETS, ReconstructConfig, reconstruct_to_folder
 

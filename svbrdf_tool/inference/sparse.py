@@ -40,7 +40,7 @@ from scipy.spatial import cKDTree
 from ..device.leds import LedTables, Windows, led_tables
 
 BLOCK = 256
-"""Texels per block (one LED set each); equal to ``reconstruct.CHUNK_QUANTUM``."""
+"""Texels per block (one LED set each); equal to ``chunks.CHUNK_QUANTUM``."""
 PROBE_STRIDE = 4
 """Every this many texels of a block is a probe."""
 MARGIN_SPACINGS = 1.0

@@ -2,8 +2,9 @@
 
 Physics code is written once against this namespace (plus operators, which
 both libraries share), so the simulator, fitting and relighting (numpy) and
-training (torch) evaluate the very same formulas.  torch is never imported here:
-a torch tensor is recognised by its module name.
+training (torch) evaluate the very same formulas.  torch is not imported with this
+module: a torch tensor is recognised by its module name, and torch is imported only
+when one is seen.
 """
 
 from __future__ import annotations

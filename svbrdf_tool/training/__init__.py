@@ -12,5 +12,6 @@ gating_stats per-expert statistics on the validation set
 pca         PCA lighting patterns (the baseline)
 evaluation  the paper's comparison at small scale (docs/evaluation.md)
 
-Nothing outside this package imports torch (docs/design.md section 5).
+Nothing outside this package imports torch at module level; the physics (``physics/_xp.py``, ``Rig.to_torch``)
+and the exporter import it inside the functions that take tensors (docs/design.md section 5).
 """

@@ -2,7 +2,7 @@
 
 Tolerance: none; files are compared by sha256.  What makes it hold:
 
-- chunks of texels start at multiples of ``reconstruct.CHUNK_QUANTUM`` (256, the
+- chunks of texels start at multiples of ``chunks.CHUNK_QUANTUM`` (256, the
   fitting's own chunk), so the fit sees the same batches whatever ``--chunk``,
   ``--workers`` (each worker fits whole 256-texel chunks) or the executor;
 - ``ChunkProcessor.infer`` recomputes a row that is alone in its expert's batch

@@ -1,7 +1,7 @@
 """Scale-out on Ray (docs/production.md): a local Ray instance started here (``ray.init(num_cpus=2)``), the tiny model.
 
 Tolerance: none.  The Ray executor sends the same aligned chunks of texels
-(``reconstruct.CHUNK_QUANTUM``) to actors that each hold an ONNX Runtime session
+(``chunks.CHUNK_QUANTUM``) to actors that each hold an ONNX Runtime session
 and the rig, so every texel sees the same batches as in the local executor and
 the maps are compared byte for byte (file sha256).
 """
