@@ -74,3 +74,23 @@ def test_the_cli_refuses_a_size_below_one(capfd, size):
     with pytest.raises(SystemExit) as e:
         main(["reconstruct", "scan", "-o", "out", "--texture-size", str(size)])
     assert e.value.code == 2 and "--texture-size" in capfd.readouterr().err
+
+
+@pytest.mark.slow
+def test_reconstruct_writes_reduced_materials_and_full_maps(capfd, tiny_model_dir, mini_scan_dir, tmp_path):
+    """The CLI end to end: --texture-size below the resolution reduces the glTF/USD textures only."""
+    import json
+
+    from svbrdf_tool.cli import main
+    from svbrdf_tool.io.images import image_spec
+
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as e:
+        main(["reconstruct", str(mini_scan_dir), "-o", str(out), "--model", str(tiny_model_dir), "--resolution", "32",
+              "--workers", "1", "--texture-size", "16", "-q"])
+    assert e.value.code == 0, capfd.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert report["material_texture_size"] == 16
+    assert image_spec(out / "maps" / "normal.exr")[:2] == (32, 32)
+    pngs = sorted(out.glob("*.png"))
+    assert pngs and all(image_spec(p)[:2] == (16, 16) for p in pngs)
