@@ -156,17 +156,18 @@ def _check_model_memory(net, device) -> None:
 MEMORY_BASE_BYTES = 2000 << 20
 """Peak memory of a reconstruction besides what grows with the texels: the model, the two specular buffers of
 the pipelined chunks (2 x 8,192 x 12,288 float32), the fitting workers (docs/performance.md)."""
-MEMORY_BYTES_PER_TEXEL = 380
-"""Peak memory per texel besides the measurements (12 bytes per pattern): positions, the chunk results, the
-assembled maps and the copies their writers make; with the measurements 524 bytes at 12 patterns, against
-511 measured between 1024² and 2048² (docs/performance.md, "Resolution and memory")."""
+MEMORY_BYTES_PER_TEXEL = 110
+"""Peak memory per texel besides the measurements (12 bytes per pattern): the peak is ingest's (the texel
+positions and the rectification's buffers beside the measurements; the chunk results and the assembled maps
+come after the measurements are freed); with the measurements 254 bytes at 12 patterns, against 248 measured
+between 1024² and 4096² and ingest alone at 8192² 15.8 GB (docs/performance.md, "Resolution and memory")."""
 
 
 def memory_needed(resolution: int, n_patterns: int) -> int:
     """Bytes of memory a reconstruction at ``resolution`` with ``n_patterns`` patterns needs at its peak, about.
 
     >>> round(memory_needed(1024, 12) / 2**30, 1), round(memory_needed(4096, 12) / 2**30, 1)
-    (2.5, 10.1)
+    (2.2, 5.9)
     """
     return MEMORY_BASE_BYTES + int(resolution) ** 2 * (12 * int(n_patterns) + MEMORY_BYTES_PER_TEXEL)
 
