@@ -78,10 +78,10 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
     for w in report.get("warnings", []):
         click.echo(f"warning: {w}", err=True)
     click.echo(f"wrote {out}/")
-    click.echo(f"  maps/        diffuse_albedo, specular_albedo, normal, tangent, roughness (EXR), mask, expert, gate, "
-               f"residual")
-    click.echo(f"  previews/    PNG pictures of the maps")
-    click.echo(f"  viz/         experts.png, expert_lumitexels.png, gate_histogram.png, gating.json, residual.png")
+    click.echo("  maps/        diffuse_albedo, specular_albedo, normal, tangent, roughness (EXR), mask, expert, gate, "
+               "residual")
+    click.echo("  previews/    PNG pictures of the maps")
+    click.echo("  viz/         experts.png, expert_lumitexels.png, gate_histogram.png, gating.json, residual.png")
     res = st.get("measurement_residual") or {}
     if res.get("after"):
         click.echo(f"  residual     median {100 * res['after']['median']:.2f} %, p90 {100 * res['after']['p90']:.2f} % "
@@ -89,5 +89,5 @@ def command(scan_dir, out_dir, patterns, model, resolution, chunk, workers, thre
                                               f"{res.get('refined_texels', 0)} texels refined)" if res.get("refined") else ""))
     if "materials" in report:
         click.echo(f"  materials    {', '.join(report['materials'])}")
-    click.echo(f"  report.json  inputs, model, timings, statistics, warnings")
+    click.echo("  report.json  inputs, model, timings, statistics, warnings")
     click.echo(f"report page (open in a browser): {out / 'report.html'}")

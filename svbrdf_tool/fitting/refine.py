@@ -200,7 +200,6 @@ class PatternGroupTable:
         iy = np.clip(np.floor(fy).astype(int), 1, ny - 3)
         w = (catmull_rom(fy - iy)[:, :, None] * catmull_rom(fx - ix)[:, None, :]).reshape(-1, 16).astype(np.float32)
         cell = iy * nx + ix
-        off = np.arange(-1, 3)
         n32 = np.asarray(normal, np.float32)
         out = np.empty((p.shape[0], self.n_cols, 3))
         for c in np.unique(cell):
