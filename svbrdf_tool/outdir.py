@@ -66,8 +66,13 @@ def _unlock(fd) -> None:
 def stale_temp_folders(target: str | os.PathLike) -> list[Path]:
     """The ``.NAME.tmp-*`` folders beside ``target`` that no live run holds (left by a killed run)."""
     target = Path(target).absolute()
+    return _unheld(target.parent.glob(f".{glob.escape(target.name)}.tmp-*"))
+
+
+def _unheld(candidates) -> list[Path]:
+    """The real folders (no symlinks) among ``candidates`` whose lock no live run holds, sorted by name."""
     out = []
-    for p in sorted(target.parent.glob(f".{glob.escape(target.name)}.tmp-*")):
+    for p in sorted(candidates):
         if p.is_dir() and not p.is_symlink():
             fd = _lock(p)
             if fd is not None:
@@ -115,14 +120,7 @@ def salvage_temp_folders(root: str | os.PathLike, keep: str) -> None:
     """Every ``.NAME.tmp-*`` in ``root`` that no live run holds: its ``keep`` subfolder becomes ``.NAME.partial``
     (the newest one's, where several), the rest is removed (a batch starting over a root a killed batch left)."""
     root = Path(root)
-    stale = []
-    for p in root.glob(".*.tmp-*"):
-        if p.is_dir() and not p.is_symlink():
-            fd = _lock(p)
-            if fd is not None:
-                _unlock(fd)
-                stale.append(p)
-    for p in sorted(stale, key=_mtime, reverse=True):
+    for p in sorted(_unheld(root.glob(".*.tmp-*")), key=_mtime, reverse=True):
         partial = partial_dir(root / p.name[1:].rsplit(".tmp-", 1)[0])
         if (p / keep).is_dir() and not (partial.exists() and _mtime(partial) >= _mtime(p / keep)):
             keep_partial(p / keep, partial.parent / partial.name[1:-len(PARTIAL_SUFFIX)])

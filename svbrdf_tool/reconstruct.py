@@ -30,7 +30,7 @@ import numpy as np
 
 from . import capture
 from .capture.ingest import physical_memory_bytes
-from .chunks import CHUNK_QUANTUM, TEXEL_BYTES, TEXEL_FIELDS, ChunkProcessor, ChunkTotals, aligned_chunk, chunk_slices, limit_normals
+from .chunks import TEXEL_BYTES, TEXEL_FIELDS, ChunkProcessor, ChunkTotals, aligned_chunk, chunk_slices
 from .chunkstore import DiskStore, MemoryStore, measurements_digest, remove_store, run_identity, runtime_identity
 from .dist import run_chunks
 from .errors import InputError, OutputError
@@ -48,8 +48,8 @@ from .safety import path_input, scan_folder
 from .svbrdf import SVBRDF
 from .viz import write_gating_pictures, write_residual_picture
 
-__all__ = ["CHUNK_QUANTUM", "ChunkProcessor", "FIT_PRESETS", "ReconstructConfig", "Reconstruction", "aligned_chunk",
-           "default_model_dir", "limit_normals", "reconstruct", "reconstruct_to_folder", "reconstruction_inputs", "run"]
+__all__ = ["FIT_PRESETS", "ReconstructConfig", "Reconstruction", "default_model_dir", "reconstruct", "reconstruct_to_folder",
+           "reconstruction_inputs", "resolve_config", "run"]
 
 DEFAULT_MODEL_ENV = "SVBRDF_TOOL_MODEL"
 
@@ -84,7 +84,7 @@ class ReconstructConfig:
     resolution: int = 1024
     """Texture resolution R (texels per side)."""
     chunk: int = 8192
-    """Texels per inference/fitting chunk (a multiple of :data:`CHUNK_QUANTUM`); bounds the decoded lumitexels'
+    """Texels per inference/fitting chunk (a multiple of :data:`~svbrdf_tool.chunks.CHUNK_QUANTUM`); bounds the decoded lumitexels'
     memory (2 x chunk x LEDs x 4 bytes), not the rest (:func:`memory_needed`)."""
     workers: int = 2
     """Fitting processes (one thread each)."""
@@ -110,15 +110,16 @@ class ReconstructConfig:
         return {k: v for k, v in self.report().items() if k not in ("workers", "threads", "pipelined")}
 
 
-def default_config(**settings) -> ReconstructConfig:
-    """:class:`ReconstructConfig` with ``settings`` checked (one-line :class:`InputError` for a bad value)."""
+def resolve_config(config: ReconstructConfig | None = None, **settings) -> ReconstructConfig:
+    """``config`` (default :class:`ReconstructConfig`) with ``settings`` replaced, checked and normalised.
+
+    An unknown setting is a ``TypeError`` (a programming error); a bad value a one-line
+    :class:`InputError`.  ``chunk`` is rounded to a multiple of :data:`~svbrdf_tool.chunks.CHUNK_QUANTUM`.
+    """
     unknown = sorted(set(settings) - {f.name for f in fields(ReconstructConfig)})
     if unknown:
         raise TypeError(f"unknown reconstruction settings: {', '.join(unknown)}")
-    return _checked(ReconstructConfig(**settings))
-
-
-def _checked(cfg: ReconstructConfig) -> ReconstructConfig:
+    cfg = replace(config if config is not None else ReconstructConfig(), **settings)
     r = cfg.resolution
     if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or not 8 <= r <= 8192:
         raise InputError(f"resolution must be an integer in [8, 8192], got {r}")
@@ -224,7 +225,7 @@ def reconstruct(scan_dir, model=None, config: ReconstructConfig | None = None, *
         The settings (default ``ReconstructConfig()``); keyword ``settings`` (its field
         names: ``resolution``, ``chunk``, ``workers``, ``threads``, ``sparse``, ``refine``,
         ``fit``) replace single fields.  ``chunk`` is rounded down to a multiple of
-        :data:`CHUNK_QUANTUM`.  The maps do not depend on ``chunk``, ``workers``,
+        :data:`~svbrdf_tool.chunks.CHUNK_QUANTUM`.  The maps do not depend on ``chunk``, ``workers``,
         ``threads`` nor ``executor`` (byte-identical).  ``sparse`` decodes the network's
         specular lumitexel only on the LEDs that a fit with restricted spread candidates
         reads (:mod:`svbrdf_tool.inference.sparse`: 1.9-2.8x faster inference at 1024² on
@@ -259,7 +260,7 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
     same bytes as an uninterrupted run's.  Chunks of other inputs or settings are removed
     and the run starts from the first chunk (report.json says why, under ``warnings``).
     """
-    cfg = _checked(replace(config, **settings) if config is not None else default_config(**settings))
+    cfg = resolve_config(config, **settings)
     if executor not in ("local", "ray"):
         raise InputError(f"unknown executor '{executor}'; valid executors: local, ray")
     cfg = replace(cfg, pipelined=executor == "local" and cfg.workers > 1)
@@ -451,7 +452,7 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, config: ReconstructConf
     """
     inputs = reconstruction_inputs(scan_dir, model, kwargs.get("patterns"))
     run_kwargs = {k: kwargs.pop(k) for k in ("patterns", "progress", "executor", "address") if k in kwargs}
-    cfg = _checked(replace(config, **kwargs) if config is not None else default_config(**kwargs))
+    cfg = resolve_config(config, **kwargs)
     with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs, keep=CHUNKS_DIR, resume=resume) as tmp:
         store_dir = tmp / CHUNKS_DIR
         check_disk(tmp, cfg.resolution, materials, held=_tree_bytes(store_dir))

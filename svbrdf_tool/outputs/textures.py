@@ -41,6 +41,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io.images import srgb_encode
+from ..physics.frames import orthogonal_tangent
 
 Q16 = 65535  # 16-bit PNG code range
 Q8 = 255  # 8-bit PNG code range
@@ -395,9 +396,10 @@ def reduced(svbrdf, texture_size: int | None):
     Blocks of ``f x f`` texels (:func:`material_factor`; the last row and column of blocks may be
     cut short) become one: the mean of their valid texels' albedos and alphas, their mean
     normal renormalised, their tangents' mean (each turned to the side of the block's first
-    valid tangent: t and -t are the same frame) made orthogonal to it; a block with no valid
-    texel is masked out.  Expert, gate and residual maps are not carried.  Works one row of
-    blocks at a time (memory: ``f`` rows of the maps in float64).
+    valid tangent: t and -t are the same frame) made orthogonal to it (the x axis made
+    orthogonal where they cancel out); a block with no valid texel is masked out.  Expert,
+    gate and residual maps are not carried.  Works one row of blocks at a time (memory: ``f``
+    rows of the maps in float64).
     """
     R = svbrdf.resolution
     f = material_factor(R, texture_size)
@@ -425,10 +427,7 @@ def reduced(svbrdf, texture_size: int | None):
         tb = blocks(svbrdf.tangent)
         ref = tb[np.arange(r), np.argmax(w > 0, axis=1)]
         sign = np.where(np.einsum("bkc,bc->bk", tb, ref) < 0, -1.0, 1.0)
-        t = (tb * (sign * w)[..., None]).sum(axis=1)
-        t = t - np.sum(t * n, axis=-1, keepdims=True) * n
-        tl = np.linalg.norm(t, axis=-1, keepdims=True)
-        t = np.where(tl > 1e-6, t / np.maximum(tl, 1e-30), _unit(np.cross(n, np.array([0.0, 1.0, 0.0]))))
+        t = orthogonal_tangent((tb * (sign * w)[..., None]).sum(axis=1), n, fallback=ex)
         v = ok[:, None]
         out["rho_d"][i] = np.where(v, mean(svbrdf.diffuse_albedo), 0.0)
         out["rho_s"][i] = np.where(v, mean(svbrdf.specular_albedo), 0.0)

@@ -22,7 +22,8 @@ import json
 import numpy as np
 import pytest
 
-from svbrdf_tool.reconstruct import CHUNK_QUANTUM, ChunkProcessor, aligned_chunk, reconstruct_to_folder
+from svbrdf_tool.chunks import CHUNK_QUANTUM, ChunkProcessor, aligned_chunk
+from svbrdf_tool.reconstruct import reconstruct_to_folder
 
 from ._util import REF_RES, maps_digest, tree_digest
 
