@@ -1,14 +1,10 @@
 """On-the-fly synthetic lumitexels for training, from the shared physics (torch tensors).
 
-A training sample is one surface point of the sample plane under the device's LEDs:
-
-- position: uniform over the sample region ``[-W/2, W/2] x [-H/2, H/2]``, z = 0 (mm);
-- normal: polar angle from +z half-normal with ``normal_sigma_deg`` (redrawn above
-  ``normal_max_deg``), azimuth uniform -- biased towards +z as real near-planar
-  samples are; tangent: uniform azimuth around the normal;
-- ``ax, ay``: log-uniform in [0.006, 0.503], both redrawn while both > 0.35
-  (Kang et al. 2018/2019);
-- ``rho_d ~ U[0, 1]``, ``rho_s ~ U[0, 10]`` (gray).
+A training sample is one surface point of the sample plane under the device's LEDs,
+drawn by the project's one random-material sampler
+(:func:`svbrdf_tool.physics.sampling.random_materials`, its distribution there) with a
+half-normal tilt of the normal (``normal_sigma_deg``, redrawn above ``normal_max_deg``):
+biased towards +z as real near-planar samples are.
 
 Labels are the diffuse lumitexel (LED-group means of the rho_d term, (N, G)) and the
 specular lumitexel (rho_s term per LED, (N, L)); the network's input is the full
@@ -22,16 +18,13 @@ from its seed and resumable from the generator state.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 
-from ..physics import ALPHA_MAX, ALPHA_MIN, RHO_D_MAX, RHO_S_MAX, Rig, lumitexel_basis, shading_frame
+from ..physics import Rig, lumitexel_basis
+from ..physics.sampling import random_materials
 from .models import parameter_features
-
-ALPHA_REDRAW = 0.35
-"""Both alphas are redrawn while both exceed this (Kang et al.)."""
 
 
 @dataclass(frozen=True)
@@ -77,31 +70,6 @@ class Batch:
         return Batch(*(g(getattr(self, k)) for k in self.__dataclass_fields__))
 
 
-def sample_alphas(n: int, gen: torch.Generator, device="cpu"):
-    """``(ax, ay)`` (n,) log-uniform in [ALPHA_MIN, ALPHA_MAX], redrawn while both > 0.35."""
-    lo, hi = math.log(ALPHA_MIN), math.log(ALPHA_MAX)
-    draw = lambda k: torch.exp(lo + (hi - lo) * torch.rand(k, 2, generator=gen, device=device))
-    a = draw(n)
-    bad = (a > ALPHA_REDRAW).all(dim=1)
-    while bool(bad.any()):
-        a[bad] = draw(int(bad.sum()))
-        bad = (a > ALPHA_REDRAW).all(dim=1)
-    return a[:, 0], a[:, 1]
-
-
-def sample_normals(n: int, gen: torch.Generator, sigma_deg: float, max_deg: float, device="cpu"):
-    """(n, 3) unit normals, polar angle half-normal(sigma) truncated at ``max_deg``, azimuth uniform."""
-    sigma, tmax = math.radians(sigma_deg), math.radians(max_deg)
-    theta = (torch.randn(n, generator=gen, device=device) * sigma).abs()
-    bad = theta > tmax
-    while bool(bad.any()):
-        theta[bad] = (torch.randn(int(bad.sum()), generator=gen, device=device) * sigma).abs()
-        bad = theta > tmax
-    phi = torch.rand(n, generator=gen, device=device) * (2 * math.pi)
-    st = torch.sin(theta)
-    return torch.stack([st * torch.cos(phi), st * torch.sin(phi), torch.cos(theta)], dim=1)
-
-
 class Sampler:
     """Draws and renders training batches for one device.
 
@@ -116,7 +84,8 @@ class Sampler:
         self.cfg = cfg
         self.torch_device = torch_device
         self.rig = Rig.from_device(device).to_torch(torch_device)
-        self.half_size_mm = torch.tensor([float(device.sample_size_mm[0]) / 2, float(device.sample_size_mm[1]) / 2])
+        self.sample_size_mm = (float(device.sample_size_mm[0]), float(device.sample_size_mm[1]))
+        self.half_size_mm = torch.tensor([self.sample_size_mm[0] / 2, self.sample_size_mm[1] / 2])
         self.n_leds = self.rig.n_leds
         self.n_groups = self.rig.n_groups
         # the group means by index_add: the dense (L, G) averaging product is 99.5 % zeros
@@ -163,16 +132,10 @@ class Sampler:
         self._render_chunk = guarded
 
     def sample_parameters(self, n: int, gen: torch.Generator) -> Batch:
-        d = self.torch_device
-        xy = (torch.rand(n, 2, generator=gen, device=d) * 2 - 1) * self.half_size_mm.to(d)
-        pos = torch.cat([xy, torch.zeros(n, 1, device=d)], dim=1)
-        normal = sample_normals(n, gen, self.cfg.normal_sigma_deg, self.cfg.normal_max_deg, d)
-        guess = torch.randn(n, 3, generator=gen, device=d)  # isotropic: its projection has uniform azimuth
-        t, _, nrm = shading_frame(normal, guess)
-        ax, ay = sample_alphas(n, gen, d)
-        rho_d = torch.rand(n, generator=gen, device=d) * RHO_D_MAX
-        rho_s = torch.rand(n, generator=gen, device=d) * RHO_S_MAX
-        return Batch(pos, nrm, t, ax, ay, rho_d, rho_s)
+        """``n`` random parameter sets (:func:`~svbrdf_tool.physics.sampling.random_materials`, half-normal tilt)."""
+        m = random_materials(n, gen, max_tilt_deg=self.cfg.normal_max_deg, sample_size_mm=self.sample_size_mm,
+                             tilt_sigma_deg=self.cfg.normal_sigma_deg, device=self.torch_device)
+        return Batch(m["pos"], m["normal"], m["tangent"], m["ax"], m["ay"], m["rho_d"], m["rho_s"])
 
     @torch.no_grad()
     def render(self, b: Batch) -> Batch:

@@ -36,10 +36,14 @@ def test_subsets_are_nested_cover_the_lobe_and_are_deterministic(rig32, rig64, r
         cand = np.flatnonzero((spec[i] > tau * spec[i].max()) & allowed)
         assert f <= set(cand)  # spread LEDs carry the lobe, among the candidates
         n_cand = len(set(cand) - set(coarse.index[i, :48]))
+        assert len(f) <= min(n_cand, 256)
+        if restrict:  # the coarse LEDs outside the window stand for their neighbours (score x L / coarse size) and
+            continue  # thin the window's picks by a draw-dependent factor: the exact picks are checked against the
+            # dense definition (test_restricted_selection_matches_its_dense_definition)
         if n_cand <= 64:
             assert len(f) == n_cand  # a small lobe is taken whole
         else:  # a larger one is subsampled (LED l kept with probability min(1, k score_l / sum score))
-            assert 0.5 * min(n_cand, 256) <= len(f) <= 256
+            assert 0.5 * min(n_cand, 256) <= len(f)
 
 
 def _dense_restricted_picks(y, tables, k_core, k, tau):

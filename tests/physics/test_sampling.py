@@ -41,3 +41,25 @@ def test_a_seed_gives_the_same_draw_and_a_generator_advances():
     rng = np.random.default_rng(7)
     first, second = random_materials(50, rng), random_materials(50, rng)
     assert np.array_equal(first["ax"], a["ax"]) and not np.array_equal(second["ax"], first["ax"])
+
+
+def test_half_normal_tilt_is_truncated_and_biased_towards_z():
+    m = random_materials(20000, seed=4, max_tilt_deg=75.0, tilt_sigma_deg=30.0)
+    tilt = np.degrees(np.arccos(np.clip(m["normal"][:, 2], -1, 1)))
+    assert tilt.max() <= 75.0 + 1e-9
+    # |N(0, 30 deg)| truncated at 75 deg (2.5 sigma): median ~ 0.674 sigma (truncation moves it < 0.3 deg)
+    assert abs(np.median(tilt) - 0.674 * 30.0) < 0.6
+    np.testing.assert_allclose(np.sum(m["normal"] * m["tangent"], 1), 0, atol=1e-12)
+
+
+def test_a_torch_generator_gives_float32_tensors_of_the_same_distribution():
+    torch = pytest.importorskip("torch")
+    gen = torch.Generator().manual_seed(5)
+    t = random_materials(20000, gen, max_tilt_deg=30.0, sample_size_mm=(120.0, 80.0))
+    assert all(isinstance(v, torch.Tensor) and v.dtype == torch.float32 for v in t.values())
+    n = random_materials(20000, seed=5, max_tilt_deg=30.0, sample_size_mm=(120.0, 80.0))
+    for k in ("ax", "ay", "rho_d", "rho_s"):  # means of 20k draws agree to a few standard errors
+        a, b = t[k].numpy().astype(np.float64), n[k]
+        assert abs(a.mean() - b.mean()) < 5 * np.sqrt(2 / 20000) * b.std(), k
+    assert float(t["normal"][:, 2].min()) >= np.cos(np.radians(30.0)) - 1e-6
+    assert not np.array_equal(random_materials(10, gen)["ax"].numpy(), random_materials(10, gen)["ax"].numpy())

@@ -8,7 +8,8 @@ import torch
 
 from svbrdf_tool.device import load_device
 from svbrdf_tool.physics import ALPHA_MAX, ALPHA_MIN, Rig, lumitexels
-from svbrdf_tool.training.data import ALPHA_REDRAW, DataConfig, Sampler, ValidationSet, sample_alphas
+from svbrdf_tool.physics.sampling import ALPHA_REDRAW, random_materials
+from svbrdf_tool.training.data import DataConfig, Sampler, ValidationSet
 
 N = 20000
 # log-uniform on [log a_min, log a_max] minus the redraw corner: the mean of log(alpha)
@@ -25,7 +26,8 @@ def sampler():
 
 def test_alpha_range_and_redraw_rule():
     gen = torch.Generator().manual_seed(1)
-    ax, ay = sample_alphas(N, gen)
+    m = random_materials(N, gen, tilt_sigma_deg=30.0)  # the training draw: torch tensors
+    ax, ay = m["ax"], m["ay"]
     for a in (ax, ay):
         assert float(a.min()) >= ALPHA_MIN * (1 - 1e-6) and float(a.max()) <= ALPHA_MAX * (1 + 1e-6)
     assert not bool(((ax > ALPHA_REDRAW) & (ay > ALPHA_REDRAW)).any())
