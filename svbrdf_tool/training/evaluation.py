@@ -145,7 +145,7 @@ def run_evaluation(out_dir, doc_path=None, config: str = "eval-mini", pattern_co
         "n_val": len(val), "val_seed": base.data.val_seed, "n_experts": n_experts,
         "ae": {"steps": ae_card["steps"]["ae"], "validation": ae_card["validation"]["ae"],
                "wall_s": ae_card["wall_s"]["ae"]},
-        "main_steps": base.main.steps, "batch": base.main.batch, "lr": base.main.lr,
+        "main_steps": base.main.steps, "batch": base.main.batch, "lr": base.main.lr, "recipe": recipe(base),
         "wall_minutes": round((time.perf_counter() - t0) / 60, 2),
         "torch_threads": torch.get_num_threads(),
         "results": results,
@@ -157,6 +157,47 @@ def run_evaluation(out_dir, doc_path=None, config: str = "eval-mini", pattern_co
     return summary
 
 
+def recipe(cfg: TrainConfig) -> dict:
+    """What every network of the sweep is trained with (schedule and losses), JSON-ready."""
+    m, loss = cfg.main, cfg.loss
+    return {"schedule": m.schedule, "warmup_steps": m.warmup_steps, "final_lr": m.final_lr, "loss_mode": loss.mode,
+            "distill_steps": loss.distill_steps, "latent_weight": loss.latent_weight, "balance": loss.balance,
+            "noise": cfg.data.noise, "ae_batch": cfg.ae.batch}
+
+
+def _recipe_text(summary: dict) -> str:
+    r = summary.get("recipe")
+    if r is None:  # results.json of an older sweep
+        return "the exact Pr(a)-weighted Eq. 3 loss unless noted"
+    parts = []
+    if r["warmup_steps"] or r["schedule"] != "constant":
+        parts.append(f"{r['warmup_steps']} warm-up steps, then {r['schedule']} decay to {r['final_lr']:g} x lr")
+    if r["distill_steps"]:
+        parts.append(f"latent distillation (each decoder's latent against the AE encoder's latent of the true "
+                     f"lumitexel) for the first {r['distill_steps']} steps")
+    eq3 = "the exact Pr(a)-weighted Eq. 3 loss" if r["loss_mode"] == "exact" else f"the {r['loss_mode']} Eq. 3 loss"
+    parts.append(eq3 + (" then" if r["distill_steps"] else "") + " unless noted"
+                 + (f", with the latent term (weight {r['latent_weight']:g})" if r["latent_weight"] else "")
+                 + (f" and a load-balance term ({r['balance']:g}) for the gated networks" if r["balance"] else ""))
+    return "; ".join(parts)
+
+
+def _claim(res, n: int) -> list[str]:
+    """The paper's headline claim, checked on these numbers: the gated network at # = 12 against LDAE at # = 32."""
+    get = lambda m, k: next((r["val_loss"] for r in res if r["method"] == m and r["n_patterns"] == k
+                             and r["status"] == "ok"), None)
+    lines = []
+    for moe, ldae in (("moe", "ldae"), ("moe_pcainit", "ldae_pcainit")):
+        a, b = get(moe, 12), get(ldae, 32)
+        if a is None or b is None:
+            continue
+        verdict = "reaches" if a <= b else "does not reach"
+        lines.append(f"- {LABELS[moe].replace('n experts', f'{n} experts')} at # = 12: {a:.3f}; "
+                     f"{LABELS[ldae]} at # = 32: {b:.3f}: the gated network **{verdict}** LDAE with 32 patterns "
+                     f"({100 * (a / b - 1):+.1f} %).")
+    return lines
+
+
 def _write_csv(path: Path, results: list) -> None:
     cols = ["method", "n_patterns", "n_experts", "status", "steps", "val_loss", "val_d", "val_s", "val_weighted",
             "wall_s", "steps_per_s", "decoder_and_gating_params", "used_experts"]
@@ -166,10 +207,10 @@ def _write_csv(path: Path, results: list) -> None:
             f.write(",".join("" if r.get(c) is None else str(r.get(c)) for c in cols) + "\n")
 
 
-def _cell(results, method, k, key="val_loss"):
+def _cell(results, method, k, key="val_loss", fmt="{:.3f}"):
     for r in results:
         if r["method"] == method and r["n_patterns"] == k:
-            return f"{r[key]:.3f}" if r["status"] == "ok" else "not run"
+            return fmt.format(r[key]) if r["status"] == "ok" else "not run"
     return "-"
 
 
@@ -241,11 +282,10 @@ def write_doc(summary: dict, doc_path: Path, pattern_counts, ablation_patterns) 
         f"- One latent autoencoder pre-trained once ({summary['ae']['steps']} steps, validation loss"
         f" {summary['ae']['validation']['val_loss']:.3f}) and shared, frozen, by every network below.",
         f"- Every network: {summary['main_steps']} Adam steps (lr {summary['lr']:g}) x batch {summary['batch']}"
-        " of fresh synthetic samples, the exact Pr(a)-weighted Eq. 3 loss unless noted, the same seed"
-        f" ({summary.get('seed', 0)}).",
+        f" of fresh synthetic samples, {_recipe_text(summary)}, the same seed ({summary.get('seed', 0)}).",
         f"- Score: Eq. 3 (lambda_d = 1, lambda_s = 0.05) of the top-1 routed prediction on the same fixed"
-        f" validation set ({summary['n_val']} samples, seed {summary['val_seed']}, fixed 5 % measurement noise);"
-        " lower is better.",
+        f" validation set ({summary['n_val']} samples, seed {summary['val_seed']}, fixed"
+        f" {100 * summary.get('recipe', {}).get('noise', 0.05):g} % measurement noise); lower is better.",
         "- LDAE (2x): one decoder with hidden widths x sqrt(2) (about twice the parameters); PCA: one decoder"
         " on fixed PCA patterns, #/2 signed components split into +/- physical rows.",
         f"- Whole sweep: {summary['wall_minutes']:.1f} min wall clock, {summary['torch_threads']} torch thread(s)"
@@ -266,7 +306,16 @@ def write_doc(summary: dict, doc_path: Path, pattern_counts, ablation_patterns) 
         "Trainable parameters of decoders + gating at # = %d: " % pattern_counts[0]
         + ", ".join(f"{m} {p:,}" for m, _, p in params) + ".",
         "",
+        "Wall clock per network, seconds (its main phase on the shared AE; one torch thread):",
+        "",
+        head, sep,
+        *[f"| {LABELS[m].replace('n experts', f'{n} experts').replace('n/2', f'{n // 2}')} | "
+          + " | ".join(_cell(res, m, k, "wall_s", "{:.0f}") for k in pattern_counts) + " |" for m in METHODS],
+        "",
     ]
+    claim = _claim(res, n)
+    if claim:
+        doc += ["## The paper's claim: 12 gated patterns against 32 of LDAE", "", *claim, ""]
     if abl:
         doc += ["## Ablations: top-k loss, position input", "", *abl, ""]
     doc += ["## Reading", "", "<!-- reading -->", ""]

@@ -44,5 +44,18 @@ def test_evaluation_smoke(tmp_path):
                        n_experts=4, log=lambda m: None)
     assert [r["status"] for r in s["results"]] == ["ok"] * 9
     assert doc.is_file() and (tmp_path / "docs" / "evaluation_loss.png").is_file()
-    assert "| LDAE |" in doc.read_text()
+    text = doc.read_text()
+    assert "| LDAE |" in text and "Wall clock per network" in text
+    assert "latent distillation" in text and s["recipe"]["distill_steps"] > 0  # eval-mini trains as default does
+    assert "The paper's claim" not in text  # needs # = 12 and 32
     assert json.loads((tmp_path / "ev" / "results.json").read_text())["results"][0]["method"] == "moe"
+
+
+def test_the_papers_claim_is_read_from_the_numbers():
+    from svbrdf_tool.training.evaluation import _claim
+
+    row = lambda m, k, v: {"method": m, "n_patterns": k, "status": "ok", "val_loss": v}
+    lines = _claim([row("moe", 12, 2.0), row("ldae", 32, 2.1), row("moe_pcainit", 12, 1.9),
+                    row("ldae_pcainit", 32, 1.8)], 8)
+    assert len(lines) == 2 and "**reaches**" in lines[0] and "**does not reach**" in lines[1]
+    assert "(-4.8 %)" in lines[0] and "(+5.6 %)" in lines[1]
