@@ -2,12 +2,15 @@
 
 :func:`ingest` streams pattern by pattern: for each capture it reads that one
 bracket's frames, merges them to HDR (:mod:`.hdr_merge`), converts to device
-units (:mod:`.radiometry`) and samples the texel grid (:mod:`.rectify`); only
-one bracket's frames, one HDR image and the output array are in memory at once.
+units (:mod:`.radiometry`) and samples the texel grid (:mod:`.rectify`) one block
+of grid rows at a time; only one bracket's frames, one HDR image and one block's
+sampling tables are in memory at once (the blocks' tables are kept between
+captures while they fit :data:`SAMPLER_CACHE_BYTES`, else recomputed).
 
-Memory: the output ``rgb`` is R*R x K x 3 float32 (1024^2 texels x 12
-patterns: 151 MB); the sampler adds ~90 MB at 1024^2; a 1024^2 bracket of
-three frames ~40 MB plus merge temporaries of the same order.
+Memory: the output ``rgb`` is R*R x K x 3 float32 (1024^2 texels x 12 patterns:
+151 MB) in memory, or a file (:class:`MeasurementFile`, ``out=``) whose memory is
+one chunk's at a time; a 1024^2 bracket of three frames ~40 MB plus merge
+temporaries of the same order; masks 3 bytes per texel.
 """
 
 from __future__ import annotations
@@ -25,8 +28,15 @@ from ..patterns import load_patterns, patterns_sha256
 from ..progress import Progress
 from .hdr_merge import merge_capture, read_frame
 from .radiometry import to_device_units
-from .rectify import sample_footprint, texel_sampler
+from .rectify import TexelSampler, sample_footprint, texel_sampler
 from .scan import Scan, load_scan
+
+
+BLOCK_TEXELS = 1 << 20
+"""Texels per block of grid rows the rectification samples at once (whole rows, at least one)."""
+SAMPLER_CACHE_BYTES = 512 << 20
+"""Sampling tables kept between captures at most (73 bytes per texel: up to ~2,700^2 texels); the blocks
+beyond are recomputed for every capture (0.6 s per 1024^2 texels here)."""
 
 
 def physical_memory_bytes() -> int | None:
@@ -37,20 +47,109 @@ def physical_memory_bytes() -> int | None:
         return None
 
 
+class MeasurementFile:
+    """Measurements ``(T, K, 3)`` float32 in a file instead of memory, read by texel rows.
+
+    On disk pattern-major, ``(K, T, 3)`` (each capture writes one contiguous column);
+    ``f[rows]`` (a slice or a sorted index array) reads the rows' span of each pattern and
+    gives ``(n, K, 3)`` float32, as an in-memory array would.  Made by :func:`ingest`
+    with ``out=``; the file is the caller's to remove (:meth:`remove`).
+    """
+
+    def __init__(self, path, n_texels: int, n_patterns: int, create: bool = False):
+        self.path = Path(path)
+        self.shape = (int(n_texels), int(n_patterns), 3)
+        self.dtype = np.dtype(np.float32)
+        if create:
+            with open(self.path, "wb") as f:
+                f.truncate(self.nbytes)  # sparse: unseen texels read as 0
+        self._f = open(self.path, "r+b")
+
+    @property
+    def nbytes(self) -> int:
+        return self.shape[0] * self.shape[1] * 12
+
+    def write_column(self, pattern: int, start: int, values: np.ndarray) -> None:
+        """Texels ``start .. start + len(values)`` of one pattern: ``values`` (n, 3) float32."""
+        v = np.ascontiguousarray(values, np.float32)
+        os.pwrite(self._f.fileno(), v.tobytes(), (pattern * self.shape[0] + int(start)) * 12)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows) -> np.ndarray:
+        if isinstance(rows, slice):
+            lo, hi, step = rows.indices(self.shape[0])
+            if step != 1:
+                raise IndexError("a MeasurementFile reads contiguous slices or sorted index arrays")
+            pick = None
+        else:
+            rows = np.asarray(rows)
+            if rows.dtype == bool:
+                rows = np.flatnonzero(rows)
+            if rows.size == 0:
+                return np.zeros((0,) + self.shape[1:], np.float32)
+            lo, hi = int(rows[0]), int(rows[-1]) + 1
+            if lo < 0 or hi > self.shape[0] or np.any(np.diff(rows) < 0):
+                raise IndexError("a MeasurementFile reads contiguous slices or sorted index arrays")
+            pick = rows - lo
+        n, K = max(hi - lo, 0), self.shape[1]
+        out = np.empty((n, K, 3), np.float32)
+        for k in range(K):
+            raw = os.pread(self._f.fileno(), n * 12, (k * self.shape[0] + lo) * 12)
+            out[:, k] = np.frombuffer(raw, np.float32).reshape(n, 3)
+        return out if pick is None else out[pick]
+
+    def close(self) -> None:
+        self._f.close()
+
+    def remove(self) -> None:
+        """Close and delete the file."""
+        self.close()
+        self.path.unlink(missing_ok=True)
+
+
+class TexelPositions:
+    """Texel centres of an R x R grid computed on demand: ``p[rows]`` equals ``texel_positions_mm(R)[rows]``."""
+
+    def __init__(self, device: Device, resolution: int):
+        W, H = device.sample_size_mm
+        R = int(resolution)
+        self.shape = (R * R, 3)
+        self._x = (np.arange(R) + 0.5) * (W / R) - W / 2  # as Device.texel_positions_mm
+        self._y = H / 2 - (np.arange(R) + 0.5) * (H / R)
+        self._R = R
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows) -> np.ndarray:
+        t = np.arange(self.shape[0])[rows] if isinstance(rows, slice) else np.asarray(rows)
+        if t.dtype == bool:
+            t = np.flatnonzero(t)
+        i, j = np.divmod(t, self._R)
+        return np.stack([self._x[j], self._y[i], np.zeros(t.shape)], axis=-1)
+
+
+def _row_blocks(resolution: int) -> list[tuple[int, int]]:
+    step = max(1, BLOCK_TEXELS // resolution)
+    return [(r, min(r + step, resolution)) for r in range(0, resolution, step)]
+
+
 @dataclass(eq=False)
 class Measurements:
     """Per-texel measurements of a scan in device units.
 
     Attributes
     ----------
-    rgb : (T, K, 3) float32
+    rgb : (T, K, 3) float32, or a :class:`MeasurementFile` (``ingest(out=...)``) read the same way by rows
         T = R*R texels in row-major order (as ``positions_mm``), K patterns in
         patterns-file row order: ``rgb[t, k]`` is the RGB measurement ``B_k`` of
         texel ``t`` in device units (docs/design.md section 3).  Rows of texels the
         camera does not see are 0; texels whose pixels are saturated in every
         frame of some bracket hold that bracket's clipped lower bound.  Use
         ``mask`` to select valid texels.
-    positions_mm : (T, 3) float64
+    positions_mm : (T, 3) float64, or :class:`TexelPositions` (with a :class:`MeasurementFile`)
         Texel centres, world frame, mm (z = 0).
     mask : (R, R) bool
         Valid texels: seen by the camera (in front of it, projecting inside the
@@ -118,7 +217,8 @@ class Measurements:
         }
 
 
-def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progress: bool = True) -> Measurements:
+def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progress: bool = True,
+           out=None) -> Measurements:
     """Load a scan folder, merge each bracket to HDR and rectify it onto the R x R texel grid.
 
     Parameters
@@ -133,6 +233,11 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
         Override the manifest's device (its recorded fingerprint is still checked).
     progress : bool
         Show a progress bar over the captures on stderr.
+    out : path, optional
+        Write the measurements to this file (:class:`MeasurementFile`; ``positions_mm`` then a
+        :class:`TexelPositions`) instead of holding them in memory: what a reconstruction into a
+        folder does, so that its memory does not grow with the resolution.  Removed again if
+        the ingest fails.
 
     Returns
     -------
@@ -159,7 +264,7 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
     else:
         scan = load_scan(scan_dir, patterns=patterns, device=device)
     dev = scan.device
-    if not isinstance(resolution, bool) and isinstance(resolution, (int, np.integer)) and resolution > 0:
+    if out is None and not isinstance(resolution, bool) and isinstance(resolution, (int, np.integer)) and resolution > 0:
         need = int(resolution) ** 2 * scan.n_patterns * 3 * 4
         have = physical_memory_bytes()
         if have is not None and need > have:
@@ -170,14 +275,26 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
             )
     timings = {"load": time.perf_counter() - t_start, "geometry": 0.0, "read": 0.0, "merge": 0.0, "rectify": 0.0}
     t_geo = time.perf_counter()
-    sampler = texel_sampler(dev, resolution)
-    if sampler.n_seen == 0:
+    texel_sampler(dev, resolution, rows=(0, 0))  # checks the resolution before anything is allocated
+    R = int(resolution)
+    T, K = R * R, scan.n_patterns
+    blocks = _row_blocks(R)
+    cache: dict[int, TexelSampler] = {}
+    cached_bytes = 0
+    seen = np.zeros(T, bool)
+    footprint = sample_footprint(dev)
+    for b, (r0, r1) in enumerate(blocks):
+        sampler = texel_sampler(dev, R, rows=(r0, r1))
+        seen[r0 * R:r1 * R] = sampler.seen
+        footprint |= sampler.footprint()
+        if cached_bytes + sampler.nbytes <= SAMPLER_CACHE_BYTES:
+            cache[b] = sampler
+            cached_bytes += sampler.nbytes
+    del sampler
+    if not seen.any():
         raise InputError(f"no texel of the {resolution}x{resolution} grid is seen by the camera of '{dev.name}'",
                          scan.manifest_path)
-    footprint = sample_footprint(dev) | sampler.footprint()
     n_footprint = int(footprint.sum())
-    seen_idx = np.flatnonzero(sampler.seen)
-    all_seen = seen_idx.size == sampler.seen.size
     timings["geometry"] = time.perf_counter() - t_geo
 
     dark = dark_e = None
@@ -187,9 +304,43 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
         dark_e = scan.dark.exposure_s
         timings["read"] += time.perf_counter() - t
 
-    T, K = resolution * resolution, scan.n_patterns
-    rgb = np.zeros((T, K, 3), np.float32)
-    texel_saturated = np.zeros(sampler.n_seen, bool)
+    rgb = np.zeros((T, K, 3), np.float32) if out is None else MeasurementFile(out, T, K, create=True)
+    try:
+        saturated, warnings = _rectify_captures(scan, dev, R, blocks, cache, footprint, n_footprint, dark, dark_e,
+                                                rgb, timings, progress)
+    except BaseException:
+        if out is not None:
+            rgb.remove()
+        raise
+    mask = seen & ~saturated
+    n_unseen = T - int(seen.sum())
+    if n_unseen:
+        warnings.append(f"{n_unseen} of {T} texels are not seen by the camera; they are left out of the mask")
+    if saturated.any():
+        warnings.append(f"{int(saturated.sum())} texels left out of the mask for saturation")
+    timings["total"] = time.perf_counter() - t_start
+    return Measurements(
+        rgb=rgb,
+        positions_mm=dev.texel_positions_mm(R) if out is None else TexelPositions(dev, R),
+        mask=mask.reshape(R, R),
+        saturated=saturated.reshape(R, R),
+        resolution=R,
+        device=dev,
+        patterns=scan.patterns,
+        patterns_sha256=scan.patterns_sha256,
+        warnings=warnings,
+        timings=timings,
+        scan_dir=scan.root,
+    )
+
+
+def _rectify_captures(scan, dev, R, blocks, cache, footprint, n_footprint, dark, dark_e, rgb, timings,
+                      progress) -> tuple[np.ndarray, list[str]]:
+    """Merge every capture and sample it onto the grid, block by block, into ``rgb``.
+
+    Returns the (T,) texels left out for saturation and the warnings."""
+    T = R * R
+    saturated = np.zeros(T, bool)
     warnings: list[str] = []
     with Progress(len(scan.captures), "ingest", unit="captures", enabled=progress) as bar:
         for cap in scan.captures:
@@ -197,6 +348,7 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
             timings["read"] += merged.read_s
             timings["merge"] += merged.merge_s
             t = time.perf_counter()
+            geometry = 0.0
             n_sat = int(np.count_nonzero(merged.saturated & footprint))
             if n_sat == n_footprint:
                 shortest = min(cap.frames, key=lambda f: f.exposure_s)
@@ -210,38 +362,27 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
                     f"{cap.label}: {n_sat} of {n_footprint} sample pixels saturated in every frame; "
                     f"their texels are left out of the mask"
                 )
-                texel_saturated |= sampler.touches(merged.saturated)
-            values = sampler.sample(to_device_units(merged.radiance, dev))
-            if all_seen:
-                rgb[:, cap.pattern] = values
-            else:  # scatter into a contiguous (T, 3) first: a fancy-indexed strided write is ~10x slower
-                column = np.zeros((T, 3), np.float32)
-                column[seen_idx] = values
-                rgb[:, cap.pattern] = column
-            del merged, values
-            timings["rectify"] += time.perf_counter() - t
+            radiance = to_device_units(merged.radiance, dev)
+            for b, (r0, r1) in enumerate(blocks):
+                sampler = cache.get(b)
+                if sampler is None:
+                    tg = time.perf_counter()
+                    sampler = texel_sampler(dev, R, rows=(r0, r1))
+                    geometry += time.perf_counter() - tg
+                if n_sat:
+                    block = saturated[r0 * R:r1 * R]
+                    block[sampler.seen] |= sampler.touches(merged.saturated)
+                values = sampler.sample(radiance)
+                if sampler.n_seen != sampler.seen.size:  # scatter into a contiguous (n, 3) first: a fancy-indexed
+                    column = np.zeros((sampler.seen.size, 3), np.float32)  # strided write is ~10x slower
+                    column[sampler.seen] = values
+                    values = column
+                if isinstance(rgb, MeasurementFile):
+                    rgb.write_column(cap.pattern, r0 * R, values)
+                else:
+                    rgb[r0 * R:r1 * R, cap.pattern] = values
+            del merged, radiance, values
+            timings["geometry"] += geometry
+            timings["rectify"] += time.perf_counter() - t - geometry
             bar.update(1)
-
-    mask = sampler.seen.copy()
-    mask[seen_idx[texel_saturated]] = False
-    saturated = np.zeros(T, bool)
-    saturated[seen_idx[texel_saturated]] = True
-    n_unseen = T - sampler.n_seen
-    if n_unseen:
-        warnings.append(f"{n_unseen} of {T} texels are not seen by the camera; they are left out of the mask")
-    if texel_saturated.any():
-        warnings.append(f"{int(texel_saturated.sum())} texels left out of the mask for saturation")
-    timings["total"] = time.perf_counter() - t_start
-    return Measurements(
-        rgb=rgb,
-        positions_mm=sampler.positions_mm,
-        mask=mask.reshape(resolution, resolution),
-        saturated=saturated.reshape(resolution, resolution),
-        resolution=resolution,
-        device=dev,
-        patterns=scan.patterns,
-        patterns_sha256=scan.patterns_sha256,
-        warnings=warnings,
-        timings=timings,
-        scan_dir=scan.root,
-    )
+    return saturated, warnings

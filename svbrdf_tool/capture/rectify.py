@@ -38,11 +38,12 @@ class TexelSampler:
     ----------
     resolution : int
         R.
-    positions_mm : (R*R, 3) float64
-        Texel centres, world frame, mm (row-major).
-    pixels : (R*R, 2) float64
+    positions_mm : (T, 3) float64
+        Texel centres, world frame, mm (row-major); T = R*R, or (r1 - r0) * R for the rows
+        ``(r0, r1)`` of :func:`texel_sampler`.
+    pixels : (T, 2) float64
         Projected ``(u, v)`` of each centre (meaningless where not ``seen``).
-    seen : (R*R,) bool
+    seen : (T,) bool
         In front of the camera and inside the image with a 1-pixel border.
     index : (S, 4) int32
         Flat pixel indices (``v * W + u``) of the 4 neighbours of each seen texel.
@@ -62,6 +63,11 @@ class TexelSampler:
     @property
     def n_seen(self) -> int:
         return int(self.index.shape[0])
+
+    @property
+    def nbytes(self) -> int:
+        """Memory of the tables."""
+        return sum(a.nbytes for a in (self.positions_mm, self.pixels, self.seen, self.index, self.weights))
 
     def sample(self, image: np.ndarray) -> np.ndarray:
         """Bilinear samples (S, C) float32 of ``image`` (H, W, C) at the seen texels."""
@@ -115,14 +121,18 @@ def sample_footprint(device: Device) -> np.ndarray:
     return out
 
 
-def texel_sampler(device: Device, resolution: int) -> TexelSampler:
-    """Project the texel centres of an R x R grid into the device camera and precompute bilinear weights."""
+def texel_sampler(device: Device, resolution: int, rows: tuple[int, int] | None = None) -> TexelSampler:
+    """Project the texel centres of an R x R grid into the device camera and precompute bilinear weights.
+
+    ``rows=(r0, r1)``: only the grid rows ``r0 <= i < r1`` (what ingest does block by block: the
+    same values as the whole grid's sampler gives those texels).
+    """
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or not 1 <= resolution <= MAX_RESOLUTION:
         raise InputError(f"texture resolution must be an integer in 1..{MAX_RESOLUTION}, got {resolution!r}")
     resolution = int(resolution)
     cam = device.camera
     h, w = int(cam.height), int(cam.width)
-    pos = device.texel_positions_mm(resolution)
+    pos = device.texel_positions_mm(resolution, rows)
     pix, depth = cam.project(pos)
     u, v = pix[:, 0], pix[:, 1]
     with np.errstate(invalid="ignore"):
