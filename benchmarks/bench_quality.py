@@ -180,6 +180,7 @@ def write_doc(rows, args, path: Path):
                          f"{r['seconds']['simulate']:.0f} | {t['reconstruct']:.0f} | {t['ingest']:.1f} | "
                          f"{t['inference']:.0f} | {t['fitting']:.0f} | {r['peak_rss_mb_largest_child']:,} |")
     lines.append("")
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines))
 
 
