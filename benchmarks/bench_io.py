@@ -2,10 +2,12 @@
 
 Usage::
 
-    nice python benchmarks/bench_io.py [--scan examples/brushed/scan] [--resolution 8192] [--steps ingest,write]
+    nice python benchmarks/bench_io.py [--scan examples/brushed/scan] [--resolution 8192] [--steps ingest-file,ingest,write]
 
 ``ingest``: :func:`svbrdf_tool.capture.ingest` of the scan at ``--resolution`` (the
-measurements every reconstruction starts from, 12 bytes per pattern and texel).
+measurements every reconstruction starts from, 12 bytes per pattern and texel) into memory,
+as the library's ``reconstruct`` does; ``ingest-file``: the same into a file
+(``ingest(out=...)``), as a reconstruction into a folder does.
 ``write``: the output a reconstruction writes once its maps exist, for maps of
 ``--resolution`` made by repeating the scan's ground-truth maps (``gt/``) over the
 grid: ``SVBRDF.save`` (the EXR maps, mask and previews), then the glTF and USD
@@ -36,12 +38,14 @@ from pathlib import Path
 import numpy as np
 step, scan, R, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), Path(sys.argv[4])
 t = {}
-if step == "ingest":
+if step.startswith("ingest"):
     from svbrdf_tool.capture import ingest, load_scan
     t0 = time.perf_counter()
-    meas = ingest(load_scan(scan), resolution=R, progress=False)
+    out.mkdir(parents=True)
+    meas = ingest(load_scan(scan), resolution=R, progress=False, out=out / "m.f32" if step == "ingest-file" else None)
     t["ingest"] = time.perf_counter() - t0
-    extra = {"valid_texels": int(np.count_nonzero(meas.mask)), "measurements_mb": round(meas.rgb.nbytes / 2**20)}
+    extra = {"valid_texels": int(np.count_nonzero(meas.mask)), "measurements_mb": round(meas.rgb.nbytes / 2**20),
+             "timings": {k: round(v, 1) for k, v in meas.timings.items()}}
 else:
     from dataclasses import replace
     from svbrdf_tool.reconstruct import write_materials
@@ -70,11 +74,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scan", default=str(ROOT / "examples" / "brushed" / "scan"))
     ap.add_argument("--resolution", type=int, default=8192)
-    ap.add_argument("--steps", default="ingest,write", help="comma-separated: ingest, write")
+    ap.add_argument("--steps", default="ingest-file,ingest,write", help="comma-separated: ingest-file, ingest, write")
     args = ap.parse_args(argv)
     for step in args.steps.split(","):
-        if step not in ("ingest", "write"):
-            ap.error(f"unknown step {step!r}: ingest or write")
+        if step not in ("ingest-file", "ingest", "write"):
+            ap.error(f"unknown step {step!r}: ingest-file, ingest or write")
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             done = subprocess.run([sys.executable, "-c", _CHILD, step, args.scan, str(args.resolution), str(Path(tmp) / "out")],

@@ -238,7 +238,7 @@ def _check_jobs_memory(jobs: int, scan: str, resolution) -> None:
         n_patterns = load_scan(scan).n_patterns  # headers only
     except SvbrdfError:
         return  # that scan fails on its own; the others are checked by their runs
-    need, have = jobs * memory_needed(resolution, n_patterns), physical_memory_bytes()
+    need, have = jobs * memory_needed(resolution, n_patterns, in_memory=False), physical_memory_bytes()
     if have is not None and need > have:
         raise InputError(f"--jobs {jobs} at {resolution}x{resolution} needs about {need / 2**30:.1f} GiB of memory "
                          f"({jobs} x {need / jobs / 2**30:.1f} GiB), more than this machine's {have / 2**30:.1f} GiB; "

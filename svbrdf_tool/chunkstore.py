@@ -48,11 +48,10 @@ def measurements_digest(rgb, mask) -> str:
     """sha256 of the ingested measurements (``rgb`` of every texel, then the mask): what the chunks were fitted to."""
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(mask, bool).tobytes())
-    a = np.ascontiguousarray(rgb, np.float32)
-    flat = a.reshape(-1).view(np.uint8)
-    step = 1 << 26
-    for i in range(0, flat.size, step):
-        h.update(flat[i:i + step])
+    n = len(rgb)  # an array or a MeasurementFile: read by blocks of texels, hashed in texel-major order
+    step = max(1, (1 << 26) // max(1, int(np.prod(rgb.shape[1:])) * 4))
+    for t in range(0, n, step):
+        h.update(np.ascontiguousarray(rgb[t:t + step], np.float32).view(np.uint8).reshape(-1))
     return h.hexdigest()
 
 

@@ -6,9 +6,11 @@ materials, report.json) atomically.  The CLI command ``svbrdf-tool
 reconstruct`` calls the latter.
 
 Decoded lumitexels exist for one chunk of texels at a time (``chunk`` rows x 12,288 LEDs
-x 4 bytes, 0.4 GB at the default 8,192, twice when pipelined); the measurements and the
-assembled maps are held whole, so memory grows with the resolution (:func:`memory_needed`,
-checked before any pixel is read).
+x 4 bytes, 0.4 GB at the default 8,192, twice when pipelined).  :func:`reconstruct` holds the
+measurements whole; :func:`reconstruct_to_folder` keeps them in a file of the output's temp
+folder (:data:`MEASUREMENTS_FILE`) read chunk by chunk; the assembled maps are held whole by
+both, so memory still grows with the resolution (:func:`memory_needed`, checked before any
+pixel is read).
 The chunk processing lives in :mod:`svbrdf_tool.chunks`, the completed chunks in a store
 (:mod:`svbrdf_tool.chunkstore`: on disk in the output's temp folder for
 :func:`reconstruct_to_folder`, so that ``resume`` continues an interrupted run), the
@@ -29,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from . import capture
-from .capture.ingest import physical_memory_bytes
+from .capture.ingest import MeasurementFile, physical_memory_bytes
 from .chunks import TEXEL_BYTES, TEXEL_FIELDS, ChunkProcessor, ChunkTotals, aligned_chunk, chunk_slices
 from .chunkstore import DiskStore, MemoryStore, measurements_digest, remove_store, run_identity, runtime_identity
 from .dist import run_chunks
@@ -158,25 +160,40 @@ MEMORY_BASE_BYTES = 2000 << 20
 """Peak memory of a reconstruction besides what grows with the texels: the model, the two specular buffers of
 the pipelined chunks (2 x 8,192 x 12,288 float32), the fitting workers (docs/performance.md)."""
 MEMORY_BYTES_PER_TEXEL = 110
-"""Peak memory per texel besides the measurements (12 bytes per pattern): the peak is ingest's (the texel
-positions and the rectification's buffers beside the measurements; the chunk results and the assembled maps
-come after the measurements are freed); with the measurements 254 bytes at 12 patterns, against 248 measured
-between 1024² and 4096² and ingest alone at 8192² 15.8 GB (docs/performance.md, "Resolution and memory")."""
+"""With the measurements in memory (:func:`reconstruct`): peak memory per texel besides them (12 bytes per
+pattern): the texel positions, the masks and the maps assembled after the measurements are freed; with the
+measurements 254 bytes at 12 patterns, against 248 measured between 1024² and 4096² when every
+reconstruction held them (docs/performance.md, "Resolution and memory")."""
+OUTPUT_BYTES_PER_MAP_TEXEL = 110
+"""With the measurements in a file (:func:`reconstruct_to_folder`): peak memory per texel, that of the
+output stage: the assembled maps (76 bytes) and the previews' temporaries (27 measured at 4096²)."""
+MATERIAL_BYTES_PER_TEXTURE_TEXEL = 430
+"""The glTF/USD/OpenPBR textures' temporaries per texel of the material textures (at most
+:data:`~svbrdf_tool.outputs.textures.DEFAULT_TEXTURE_SIZE` per side: 1.8 GB measured over the maps at 2048²)."""
 
 
-def memory_needed(resolution: int, n_patterns: int) -> int:
+def memory_needed(resolution: int, n_patterns: int, in_memory: bool = True) -> int:
     """Bytes of memory a reconstruction at ``resolution`` with ``n_patterns`` patterns needs at its peak, about.
+
+    ``in_memory``: the measurements held in memory (:func:`reconstruct`), whose peak grows with
+    them; else in a file (:func:`reconstruct_to_folder`), and the peak is the output stage's.
 
     >>> round(memory_needed(1024, 12) / 2**30, 1), round(memory_needed(4096, 12) / 2**30, 1)
     (2.2, 5.9)
+    >>> [round(memory_needed(r, 12, in_memory=False) / 2**30, 1) for r in (1024, 4096, 8192)]
+    [2.5, 5.4, 10.5]
     """
-    return MEMORY_BASE_BYTES + int(resolution) ** 2 * (12 * int(n_patterns) + MEMORY_BYTES_PER_TEXEL)
+    R = int(resolution)
+    if in_memory:
+        return MEMORY_BASE_BYTES + R ** 2 * (12 * int(n_patterns) + MEMORY_BYTES_PER_TEXEL)
+    textures = min(R, DEFAULT_TEXTURE_SIZE) ** 2
+    return MEMORY_BASE_BYTES + R ** 2 * OUTPUT_BYTES_PER_MAP_TEXEL + textures * MATERIAL_BYTES_PER_TEXTURE_TEXEL
 
 
-def _check_run_memory(resolution: int, scan) -> None:
+def _check_run_memory(resolution: int, scan, in_memory: bool = True) -> None:
     """Refuse, before any pixel is read, a resolution whose maps would not fit in this machine's memory (a run
     that would otherwise die after hours of work)."""
-    need = memory_needed(resolution, scan.n_patterns)
+    need = memory_needed(resolution, scan.n_patterns, in_memory)
     have = physical_memory_bytes()
     if have is not None and need > have:
         raise InputError(
@@ -195,6 +212,17 @@ def _full_map(name: str, width: int, dtype, R: int, valid, values) -> np.ndarray
         out[:] = np.asarray(MAP_DEFAULTS[name], dtype)
     out[valid] = values
     return out
+
+
+class _ValidTexels:
+    """``m[name]``: the valid texels' values of one (R*R, width) map, (N,) for width 1 -- a copy made when read."""
+
+    def __init__(self, maps: dict, valid: np.ndarray):
+        self._maps, self._valid = maps, valid
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        v = self._maps[name][self._valid]
+        return v[:, 0] if v.shape[1] == 1 else v
 
 
 @dataclass(eq=False)
@@ -252,13 +280,18 @@ def reconstruct(scan_dir, model=None, config: ReconstructConfig | None = None, *
 
 def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patterns=None, progress: bool = True,
         executor: str = "local", address: str | None = None, store_dir=None, resume: bool = False,
-        **settings) -> Reconstruction:
+        scratch_dir=None, **settings) -> Reconstruction:
     """:func:`reconstruct`, keeping the completed chunks in ``store_dir`` when given (:mod:`svbrdf_tool.chunkstore`).
 
     With ``resume``, the chunks an earlier run of the same inputs and settings left in
     ``store_dir`` are taken over and the run goes on from the next one; the maps are the
     same bytes as an uninterrupted run's.  Chunks of other inputs or settings are removed
     and the run starts from the first chunk (report.json says why, under ``warnings``).
+
+    With ``scratch_dir``, the ingested measurements go to a file there (:data:`MEASUREMENTS_FILE`,
+    :class:`~svbrdf_tool.capture.ingest.MeasurementFile`) instead of memory, read chunk by chunk
+    and removed when the chunks are done (memory: :func:`memory_needed`); a run that fails leaves it
+    to the caller (:func:`reconstruct_to_folder` removes the temp folder it is in).
     """
     cfg = resolve_config(config, **settings)
     if executor not in ("local", "ray"):
@@ -277,8 +310,9 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
     scan = capture.load_scan(scan_dir, patterns=patterns)  # headers only: cheap
     net.check(scan.device, scan.patterns_sha256, source=Path(scan_dir))  # refuse a mismatch before reading pixels
     _check_model_memory(net, scan.device)
-    _check_run_memory(cfg.resolution, scan)
-    meas = capture.ingest(scan, resolution=cfg.resolution, progress=progress)
+    _check_run_memory(cfg.resolution, scan, in_memory=scratch_dir is None)
+    meas = capture.ingest(scan, resolution=cfg.resolution, progress=progress,
+                          out=None if scratch_dir is None else Path(scratch_dir) / MEASUREMENTS_FILE)
     timer.add("ingest", time.perf_counter() - t0)
     device = meas.device
 
@@ -335,14 +369,16 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
                 bar.update(sl.stop - sl.start)
     finally:
         store.close()
-    meas.rgb = None  # the measurements are all fitted: their memory goes before the maps are assembled
+    if isinstance(meas.rgb, MeasurementFile):
+        meas.rgb.remove()  # all fitted: the file goes before the outputs are written (disk_needed counts on it)
+    meas.rgb = None  # the measurements' memory goes before the maps are assembled
     totals = store.totals
     for k, v in totals.timings.items():  # every chunk's, the taken-over ones' included
         timer.add(k, v)
 
     t0 = time.perf_counter()
-    valid_maps = {f.name: store.read(f.name) for f in TEXEL_FIELDS}
-    full = {f.name: _full_map(f.name, f.width, f.dtype, R, valid, valid_maps[f.name]) for f in TEXEL_FIELDS}
+    # one field's valid texels at a time beside the maps (the report reads them back from the maps)
+    full = {f.name: _full_map(f.name, f.width, f.dtype, R, valid, store.read(f.name)) for f in TEXEL_FIELDS}
     shape3 = (R, R, 3)
     svbrdf = ReconstructedSVBRDF(
         diffuse_albedo=full["rho_d"].reshape(shape3),
@@ -359,7 +395,7 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
     )
     timer.add("assemble", time.perf_counter() - t0)
     timer.add("total", time.perf_counter() - t_all)
-    flat = {k: (v[:, 0] if v.shape[1] == 1 else v) for k, v in valid_maps.items()}
+    flat = _ValidTexels(full, valid)
     report = build_report(scan_dir=scan_dir, device=device, meas=meas, net=net, model_dir=model_dir,
                           config=cfg.report(), timings=timer.stages, totals=totals, valid_maps=flat, resolution=R,
                           warnings=warnings,
@@ -381,6 +417,10 @@ def reconstruction_inputs(scan_dir, model=None, patterns=None) -> list[tuple[str
                                                                path_input("patterns file", patterns)]
 
 
+MEASUREMENTS_FILE = "measurements.f32"
+"""The file in the output's temp folder that holds the ingested measurements while the chunks run
+(:func:`run` with ``scratch_dir``); removed before anything else is written, never part of the output."""
+
 CHUNKS_DIR = "chunks"
 """The subfolder of the output's temp folder that holds the completed chunks (:mod:`svbrdf_tool.chunkstore`);
 kept for ``resume`` when a run is interrupted (:mod:`svbrdf_tool.outdir`), never part of the output."""
@@ -400,18 +440,22 @@ def _viewer_bytes() -> int:
     return sum(p.stat().st_size for p in folder.iterdir() if p.is_file())
 
 
-def disk_needed(resolution: int, materials: bool = True) -> int:
-    """Bytes of temporary and output space a reconstruction at ``resolution`` needs at most (the chunk store of
-    every texel and the output folder, uncompressed), before it starts.
+def disk_needed(resolution: int, materials: bool = True, n_patterns: int = 0) -> int:
+    """Bytes of temporary and output space a reconstruction at ``resolution`` needs at most, before it starts.
 
-    >>> round(disk_needed(1024) / 2**20), round(disk_needed(8192) / 2**30, 1)
+    The chunk store of every texel throughout, and first the measurements file of ``n_patterns``
+    patterns (12 bytes each per texel, removed when the chunks are done), then the output
+    folder (uncompressed): whichever of the two is larger.
+
+    >>> round(disk_needed(1024, n_patterns=12) / 2**20), round(disk_needed(8192, n_patterns=12) / 2**30, 1)
     (243, 15.1)
     """
-    per_texel = TEXEL_BYTES + OUTPUT_BYTES_PER_TEXEL - (0 if materials else 64)
+    output = OUTPUT_BYTES_PER_TEXEL - (0 if materials else 64)
+    per_texel = TEXEL_BYTES + max(output, 12 * int(n_patterns))
     return int(resolution) ** 2 * per_texel + FIXED_OUTPUT_BYTES + (_viewer_bytes() if materials else 0)
 
 
-def check_disk(folder: Path, resolution: int, materials: bool = True, held: int = 0) -> None:
+def check_disk(folder: Path, resolution: int, materials: bool = True, held: int = 0, n_patterns: int = 0) -> None:
     """Refuse (one-line :class:`~svbrdf_tool.errors.OutputError`) when the file system of ``folder`` has less free
     space than :func:`disk_needed` less ``held`` bytes already there (the chunks a resumed run takes over)."""
     try:
@@ -419,7 +463,7 @@ def check_disk(folder: Path, resolution: int, materials: bool = True, held: int 
     except OSError:
         return  # no figure to check against: the writes themselves report a full disk
     free = st.f_bavail * st.f_frsize
-    need = max(disk_needed(resolution, materials) - held, 0)
+    need = max(disk_needed(resolution, materials, n_patterns) - held, 0)
     if need > free:
         raise OutputError(f"no space left on device: a {resolution}x{resolution} reconstruction needs up to {need / 2**30:.2f} GiB of "
                           f"temporary and output space here, the file system has {free / 2**30:.2f} GiB free; "
@@ -455,8 +499,9 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, config: ReconstructConf
     cfg = resolve_config(config, **kwargs)
     with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs, keep=CHUNKS_DIR, resume=resume) as tmp:
         store_dir = tmp / CHUNKS_DIR
-        check_disk(tmp, cfg.resolution, materials, held=_tree_bytes(store_dir))
-        rec = run(scan_dir, model, cfg, store_dir=store_dir, resume=resume, **run_kwargs)
+        n_patterns = capture.load_scan(scan_dir, patterns=run_kwargs.get("patterns")).n_patterns  # headers only
+        check_disk(tmp, cfg.resolution, materials, held=_tree_bytes(store_dir), n_patterns=n_patterns)
+        rec = run(scan_dir, model, cfg, store_dir=store_dir, resume=resume, scratch_dir=tmp, **run_kwargs)
         svbrdf, report = rec.svbrdf, rec.report
         svbrdf.meta = {"device_fingerprint": report["inputs"]["device_fingerprint"], "source": "reconstruct"}
         t0 = time.perf_counter()

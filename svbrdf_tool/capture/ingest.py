@@ -15,6 +15,7 @@ temporaries of the same order; masks 3 bytes per texel.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
@@ -34,9 +35,10 @@ from .scan import Scan, load_scan
 
 BLOCK_TEXELS = 1 << 20
 """Texels per block of grid rows the rectification samples at once (whole rows, at least one)."""
-SAMPLER_CACHE_BYTES = 512 << 20
-"""Sampling tables kept between captures at most (73 bytes per texel: up to ~2,700^2 texels); the blocks
-beyond are recomputed for every capture (0.6 s per 1024^2 texels here)."""
+SAMPLER_CACHE_BYTES = 640 << 20
+"""Sampling tables kept between captures at most (33 bytes per texel: up to ~4,500^2 texels); the blocks
+beyond are recomputed for every capture (about 0.6 s per 1024^2 texels here)."""
+_NO_POSITIONS, _NO_PIXELS = np.empty((0, 3)), np.empty((0, 2))
 
 
 def physical_memory_bytes() -> int | None:
@@ -76,6 +78,9 @@ class MeasurementFile:
 
     def __len__(self) -> int:
         return self.shape[0]
+
+    def __array__(self, *args, **kwargs):
+        raise TypeError(f"{self.path}: a MeasurementFile is read by rows (f[a:b]), not converted whole")
 
     def __getitem__(self, rows) -> np.ndarray:
         if isinstance(rows, slice):
@@ -287,9 +292,10 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
         sampler = texel_sampler(dev, R, rows=(r0, r1))
         seen[r0 * R:r1 * R] = sampler.seen
         footprint |= sampler.footprint()
-        if cached_bytes + sampler.nbytes <= SAMPLER_CACHE_BYTES:
-            cache[b] = sampler
-            cached_bytes += sampler.nbytes
+        slim = dataclasses.replace(sampler, positions_mm=_NO_POSITIONS, pixels=_NO_PIXELS)  # sampling needs neither
+        if cached_bytes + slim.nbytes <= SAMPLER_CACHE_BYTES:
+            cache[b] = slim
+            cached_bytes += slim.nbytes
     del sampler
     if not seen.any():
         raise InputError(f"no texel of the {resolution}x{resolution} grid is seen by the camera of '{dev.name}'",

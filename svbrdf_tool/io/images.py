@@ -223,18 +223,33 @@ def write_exr(path, array: np.ndarray, half: bool = False, channel_names=None) -
     return _write(path, a, "half" if half else "float", {"compression": "zip"}, channel_names)
 
 
+QUANTISE_BLOCK_VALUES = 1 << 20
+"""Values converted at once by :func:`_quantised` (its float64 temporaries stay a few MB at any size)."""
+
+
+def _quantised(array01, dtype, srgb: bool = False) -> np.ndarray:
+    """``round(clip(x, 0, 1) * max)`` as ``dtype`` (sRGB-encoded first with ``srgb``), a block of rows at a time:
+    the same values as the whole array at once, without its float64 temporaries."""
+    a = np.asarray(array01)
+    top = np.iinfo(dtype).max
+    convert = lambda x: np.round((srgb_encode(x) if srgb else np.clip(np.asarray(x, np.float64), 0, 1)) * top)
+    if a.ndim == 0 or a.size <= QUANTISE_BLOCK_VALUES:
+        return convert(a).astype(dtype)
+    out = np.empty(a.shape, dtype)
+    rows = max(1, QUANTISE_BLOCK_VALUES // (a.size // a.shape[0]))
+    for r in range(0, a.shape[0], rows):
+        out[r:r + rows] = convert(a[r:r + rows])
+    return out
+
+
 def write_png16(path, array01: np.ndarray) -> Path:
     """Write a 16-bit linear PNG (data texture) from values in [0, 1], tagged Raw."""
-    a = np.clip(np.asarray(array01, np.float64), 0, 1)
-    a = np.round(a * 65535).astype(np.uint16)
-    return _write(path, a, "uint16", {"oiio:ColorSpace": "Raw"})
+    return _write(path, _quantised(array01, np.uint16), "uint16", {"oiio:ColorSpace": "Raw"})
 
 
 def write_tiff16(path, array01: np.ndarray) -> Path:
     """Write a 16-bit linear TIFF (capture frame) from values in [0, 1]."""
-    a = np.clip(np.asarray(array01, np.float64), 0, 1)
-    a = np.round(a * 65535).astype(np.uint16)
-    return _write(path, a, "uint16", {"oiio:ColorSpace": "Raw", "compression": "zip"})
+    return _write(path, _quantised(array01, np.uint16), "uint16", {"oiio:ColorSpace": "Raw", "compression": "zip"})
 
 
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
@@ -245,6 +260,4 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
 
 def write_png8(path, array01: np.ndarray, srgb: bool = True) -> Path:
     """Write an 8-bit PNG; ``srgb=True`` encodes linear values to sRGB (previews, baseColor)."""
-    a = srgb_encode(array01) if srgb else np.clip(np.asarray(array01, np.float64), 0, 1)
-    a = np.round(a * 255).astype(np.uint8)
-    return _write(path, a, "uint8", {"oiio:ColorSpace": "sRGB" if srgb else "Raw"})
+    return _write(path, _quantised(array01, np.uint8, srgb), "uint8", {"oiio:ColorSpace": "sRGB" if srgb else "Raw"})

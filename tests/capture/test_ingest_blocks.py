@@ -46,7 +46,7 @@ def test_blocks_and_the_file_give_the_whole_grids_measurements(scan_dir, tmp_pat
     assert (case == "plain") == (whole.mask.all() and not whole.warnings)
     for block_rows, cache_blocks in ((3, 0), (7, 2), (1, 1000)):  # rows per block; blocks' tables kept
         monkeypatch.setattr(INGEST, "BLOCK_TEXELS", block_rows * RES)
-        monkeypatch.setattr(INGEST, "SAMPLER_CACHE_BYTES", cache_blocks * block_rows * RES * 73)
+        monkeypatch.setattr(INGEST, "SAMPLER_CACHE_BYTES", cache_blocks * block_rows * RES * 33)
         blocks = ingest(scan_dir, **kw)
         filed = ingest(scan_dir, out=tmp_path / f"m{block_rows}.f32", **kw)
         assert isinstance(filed.rgb, MeasurementFile) and isinstance(filed.positions_mm, TexelPositions)

@@ -252,7 +252,7 @@ def test_jobs_that_would_not_fit_in_memory_together_are_refused(capfd, scans, pr
     from svbrdf_tool.capture import load_scan
     from svbrdf_tool.reconstruct import memory_needed
 
-    one = memory_needed(4096, load_scan(scans[0]).n_patterns)
+    one = memory_needed(4096, load_scan(scans[0]).n_patterns, in_memory=False)  # a batch writes folders
     monkeypatch.setattr(batch_module, "physical_memory_bytes", lambda: int(2.5 * one))  # room for two, not three
     out_root = tmp_path / "out"
     code, _, err = run_cli(capfd, "batch", *scans, "-o", out_root, "--model", prod_model, "--resolution", 4096,

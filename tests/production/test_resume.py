@@ -201,12 +201,14 @@ def test_too_little_memory_is_refused_before_any_pixel_is_read(capfd, prod_scan,
     monkeypatch.setattr(capture, "ingest", lambda *a, **k: pytest.fail("pixels were read"))
     code, _, err = run_cli(capfd, "reconstruct", prod_scan, "-o", tmp_path / "out", "--model", prod_model,
                            "--resolution", 8192, "-q")
-    need = rec.memory_needed(8192, capture.load_scan(prod_scan).n_patterns)
+    need = rec.memory_needed(8192, capture.load_scan(prod_scan).n_patterns, in_memory=False)  # into a folder
     line = assert_one_line(code, err, "scan.json", "8192x8192", f"about {need / 2**30:.1f} GiB of memory", "8.0 GiB",
                            "lower resolution")
     assert str(prod_scan) in line
     assert not (tmp_path / "out").exists() and leftovers(tmp_path) == []
     assert rec.memory_needed(1024, 12) < 3 << 30 < rec.memory_needed(4096, 12) < 8 << 30  # 2.2 and 5.9 GiB
+    # the measurements in a file: 10.5 GiB at 8192² against 17.8 held in memory
+    assert rec.memory_needed(8192, 12, in_memory=False) < 11 << 30 < 17 << 30 < rec.memory_needed(8192, 12)
 
 
 def _two_stored_chunks(folder: Path) -> dict:
@@ -307,3 +309,69 @@ def test_the_run_identity_names_the_inputs():
     for key, other in (("measurements_sha256", "m2"), ("model_sha256", "b"), ("device_fingerprint", "e"),
                        ("patterns_sha256", "q"), ("n_valid", 11), ("chunk", 512), ("runtime", "onnxruntime y")):
         assert run_identity(**dict(args, **{key: other})) != ident, key
+
+
+def test_a_folder_run_keeps_its_measurements_in_a_file_of_its_temp_folder(prod_scan, prod_model, uninterrupted,
+                                                                           tmp_path, monkeypatch):
+    """reconstruct_to_folder ingests into a file inside the output's temp folder (its memory does not grow with
+    the measurements), reads it chunk by chunk, removes it before the outputs are written; the maps are the same
+    bytes as a run whose measurements are in memory."""
+    import svbrdf_tool.capture as capture
+    import svbrdf_tool.reconstruct as rec
+    from svbrdf_tool.capture.ingest import MeasurementFile
+    from svbrdf_tool.svbrdf import SVBRDF
+
+    seen = {}
+    real_ingest, real_save = capture.ingest, rec.ReconstructedSVBRDF.save
+
+    def ingest(*a, **k):
+        m = real_ingest(*a, **k)
+        if k.get("out") is not None:
+            seen["out"] = Path(k["out"])
+            seen["file"] = isinstance(m.rgb, MeasurementFile) and seen["out"].is_file()
+        else:
+            seen["in memory"] = isinstance(m.rgb, np.ndarray)
+        return m
+
+    def save(self, directory, *a, **k):
+        seen["gone before writing"] = not seen["out"].exists()
+        return real_save(self, directory, *a, **k)
+
+    monkeypatch.setattr(capture, "ingest", ingest)
+    monkeypatch.setattr(rec.ReconstructedSVBRDF, "save", save)
+    out = tmp_path / "out"
+    rec.reconstruct_to_folder(prod_scan, out, model=prod_model, resolution=RES, chunk=CHUNK, workers=1, progress=False)
+    assert seen["out"].name == rec.MEASUREMENTS_FILE and seen["out"].parent.name.startswith(".out.tmp-")
+    assert seen["file"] and seen["gone before writing"]
+    assert not (out / rec.MEASUREMENTS_FILE).exists() and leftovers(tmp_path) == []
+    assert _without_report(out) == _without_report(uninterrupted)
+    in_memory = rec.reconstruct(prod_scan, model=prod_model, resolution=RES, chunk=CHUNK, workers=1, progress=False)
+    assert seen["in memory"] and np.array_equal(in_memory.normal, SVBRDF.load(out).normal)
+
+
+def test_the_disk_check_counts_the_measurements_file_where_it_is_the_larger():
+    import svbrdf_tool.reconstruct as rec
+
+    assert rec.disk_needed(1024, n_patterns=12) == rec.disk_needed(1024)  # 144 bytes per texel < the outputs' 166
+    extra = rec.disk_needed(1024, n_patterns=64) - rec.disk_needed(1024)
+    assert extra == 1024 ** 2 * (12 * 64 - rec.OUTPUT_BYTES_PER_TEXEL)
+
+
+def test_the_run_identity_hashes_measurements_in_a_file_as_in_memory(tmp_path):
+    """The resume identity's digest reads a MeasurementFile by rows: the same digest as the array, and one
+    changed value changes it (a file is never silently converted whole, nor hashed as empty)."""
+    from svbrdf_tool.capture.ingest import MeasurementFile
+    from svbrdf_tool.chunkstore import measurements_digest
+
+    rng = np.random.default_rng(1)
+    a = rng.random((1000, 5, 3), dtype=np.float32)
+    mask = rng.random(1000) > 0.3
+    f = MeasurementFile(tmp_path / "m.f32", 1000, 5, create=True)
+    for k in range(5):
+        f.write_column(k, 0, a[:, k])
+    assert measurements_digest(f, mask) == measurements_digest(a, mask)
+    f.write_column(4, 999, a[999:, 4] + 1)
+    assert measurements_digest(f, mask) != measurements_digest(a, mask)
+    with pytest.raises(TypeError, match="read by rows"):
+        np.asarray(f)
+    f.remove()
