@@ -19,7 +19,6 @@ The summary is printed as a table and written to ``OUT_ROOT/batch-summary.json``
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 import signal
 import time
@@ -27,7 +26,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from ._pools import sigint_blocked, worker_signals
+from ._pools import RecordingSpawnContext, sigint_blocked, worker_signals
 from .capture import load_scan
 from .capture.ingest import physical_memory_bytes
 from .errors import InputError, SvbrdfError
@@ -107,18 +106,14 @@ def _worker_init() -> None:
     worker_signals(lambda: os.kill(os.getpid(), signal.SIGTERM))
 
 
-def _stop_workers(pool: ProcessPoolExecutor) -> None:
-    """SIGTERM every worker, cancel what has not started, and wait until they have cleaned up."""
-    procs = list((getattr(pool, "_processes", None) or {}).values())
-    terminate = getattr(pool, "terminate_workers", None)  # public from Python 3.14
-    if terminate is not None:
-        terminate()
-    else:
-        for proc in procs:
-            if proc.is_alive():
-                proc.terminate()
+def _stop_workers(pool: ProcessPoolExecutor, processes: list) -> None:
+    """SIGTERM every worker (``processes``, as :class:`~svbrdf_tool._pools.RecordingSpawnContext` recorded them),
+    cancel what has not started, and wait until they have cleaned up."""
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()
     pool.shutdown(wait=False, cancel_futures=True)
-    for proc in procs:
+    for proc in processes:
         proc.join(timeout=30)
 
 
@@ -197,8 +192,8 @@ def batch(
         kwargs.setdefault("workers", 1)
         # spawn, not fork: this process may already hold ONNX Runtime / BLAS thread pools,
         # and a forked child can deadlock on a lock one of their threads held
-        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_worker_init)
+        context = RecordingSpawnContext()
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_worker_init)
         try:
             with sigint_blocked():  # workers start in submit(); see svbrdf_tool._pools
                 futures = {pool.submit(_run_one, scans[i], outs[i], kwargs): i for i in todo}
@@ -210,7 +205,7 @@ def batch(
                     items[i] = BatchItem(scans[i], outs[i], "failed", 0.0, f"worker process failed: {type(e).__name__}: {e}")
                 log(_line(items[i]))
         except BaseException:  # Ctrl-C: stop the workers; each removes its temp folder on SIGTERM
-            _stop_workers(pool)
+            _stop_workers(pool, context.processes)
             raise
         pool.shutdown(wait=True)
     else:
