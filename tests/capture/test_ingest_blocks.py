@@ -34,6 +34,7 @@ def _zoomed():
     return dataclasses.replace(dev, camera=dataclasses.replace(dev.camera, K=K))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["plain", "saturated spot", "part unseen"])
 def test_blocks_and_the_file_give_the_whole_grids_measurements(scan_dir, tmp_path, monkeypatch, case):
     kw = {"resolution": RES, "progress": False}

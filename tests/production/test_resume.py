@@ -311,6 +311,7 @@ def test_the_run_identity_names_the_inputs():
         assert run_identity(**dict(args, **{key: other})) != ident, key
 
 
+@pytest.mark.slow
 def test_a_folder_run_keeps_its_measurements_in_a_file_of_its_temp_folder(prod_scan, prod_model, uninterrupted,
                                                                            tmp_path, monkeypatch):
     """reconstruct_to_folder ingests into a file inside the output's temp folder (its memory does not grow with
