@@ -29,7 +29,7 @@ from ..patterns import load_patterns, patterns_sha256
 from ..progress import Progress
 from .hdr_merge import merge_capture, read_frame
 from .radiometry import to_device_units
-from .rectify import TexelSampler, sample_footprint, texel_sampler
+from .rectify import TexelSampler, check_resolution, sample_footprint, texel_sampler
 from .scan import Scan, load_scan
 
 
@@ -118,12 +118,9 @@ class TexelPositions:
     """Texel centres of an R x R grid computed on demand: ``p[rows]`` equals ``texel_positions_mm(R)[rows]``."""
 
     def __init__(self, device: Device, resolution: int):
-        W, H = device.sample_size_mm
-        R = int(resolution)
-        self.shape = (R * R, 3)
-        self._x = (np.arange(R) + 0.5) * (W / R) - W / 2  # as Device.texel_positions_mm
-        self._y = H / 2 - (np.arange(R) + 0.5) * (H / R)
-        self._R = R
+        self._R = int(resolution)
+        self.shape = (self._R * self._R, 3)
+        self._x, self._y = device.texel_axes_mm(self._R)
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -280,8 +277,7 @@ def ingest(scan_dir, resolution: int = 1024, patterns=None, device=None, progres
             )
     timings = {"load": time.perf_counter() - t_start, "geometry": 0.0, "read": 0.0, "merge": 0.0, "rectify": 0.0}
     t_geo = time.perf_counter()
-    texel_sampler(dev, resolution, rows=(0, 0))  # checks the resolution before anything is allocated
-    R = int(resolution)
+    R = check_resolution(resolution)  # before anything is allocated
     T, K = R * R, scan.n_patterns
     blocks = _row_blocks(R)
     cache: dict[int, TexelSampler] = {}

@@ -121,15 +121,20 @@ def sample_footprint(device: Device) -> np.ndarray:
     return out
 
 
+def check_resolution(resolution) -> int:
+    """``resolution`` as an int, or :class:`InputError` unless it is an integer in 1..MAX_RESOLUTION."""
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or not 1 <= resolution <= MAX_RESOLUTION:
+        raise InputError(f"texture resolution must be an integer in 1..{MAX_RESOLUTION}, got {resolution!r}")
+    return int(resolution)
+
+
 def texel_sampler(device: Device, resolution: int, rows: tuple[int, int] | None = None) -> TexelSampler:
     """Project the texel centres of an R x R grid into the device camera and precompute bilinear weights.
 
     ``rows=(r0, r1)``: only the grid rows ``r0 <= i < r1`` (what ingest does block by block: the
     same values as the whole grid's sampler gives those texels).
     """
-    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or not 1 <= resolution <= MAX_RESOLUTION:
-        raise InputError(f"texture resolution must be an integer in 1..{MAX_RESOLUTION}, got {resolution!r}")
-    resolution = int(resolution)
+    resolution = check_resolution(resolution)
     cam = device.camera
     h, w = int(cam.height), int(cam.width)
     pos = device.texel_positions_mm(resolution, rows)

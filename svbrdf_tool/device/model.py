@@ -113,17 +113,21 @@ class Device:
         A /= A.sum(axis=0, keepdims=True)
         return A
 
+    def texel_axes_mm(self, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(x, y)``, each (R,): the texel centres' x per grid column (from -x) and y per grid row (from +y), mm."""
+        W, H = self.sample_size_mm
+        return ((np.arange(resolution) + 0.5) * (W / resolution) - W / 2,
+                H / 2 - (np.arange(resolution) + 0.5) * (H / resolution))
+
     def texel_positions_mm(self, resolution: int, rows: tuple[int, int] | None = None) -> np.ndarray:
         """(R*R, 3) texel centres, row-major (row 0 at +y, column 0 at -x), z = 0.
 
         ``rows=(r0, r1)``: only the texels of grid rows ``r0 <= i < r1`` ((r1 - r0) * R of them), the same
         values as that slice of the whole grid's.
         """
-        W, H = self.sample_size_mm
         r0, r1 = (0, resolution) if rows is None else (int(rows[0]), int(rows[1]))
-        j = (np.arange(resolution) + 0.5) * (W / resolution) - W / 2
-        i = H / 2 - (np.arange(r0, r1) + 0.5) * (H / resolution)
-        x, y = np.meshgrid(j, i)
+        j, i = self.texel_axes_mm(resolution)
+        x, y = np.meshgrid(j, i[r0:r1])
         return np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=-1)
 
     # ------------------------------------------------------------ identity/IO

@@ -62,14 +62,8 @@ class _Draws:
             self.array = np.array
             self.zeros = lambda *shape: np.zeros(shape)
 
-    def stack(self, xs, axis):
-        return self.xp.stack(xs, axis)
-
     def concatenate(self, xs, axis):
         return self.xp.cat(xs, axis) if self.torch else np.concatenate(xs, axis)
-
-    def count(self, mask) -> int:
-        return int(mask.sum())
 
 
 def _tilts(n: int, r: _Draws, max_tilt_deg: float, tilt_sigma_deg: float | None):
@@ -80,8 +74,8 @@ def _tilts(n: int, r: _Draws, max_tilt_deg: float, tilt_sigma_deg: float | None)
     sigma = math.radians(tilt_sigma_deg)
     theta = r.xp.abs(r.normal(n) * sigma)
     bad = theta > tmax
-    while r.count(bad):  # a half-normal truncated at tmax: each round keeps the few still above it
-        theta[bad] = r.xp.abs(r.normal(r.count(bad)) * sigma)
+    while int(bad.sum()):  # a half-normal truncated at tmax: each round keeps the few still above it
+        theta[bad] = r.xp.abs(r.normal(int(bad.sum())) * sigma)
         bad = theta > tmax
     return theta
 
@@ -93,9 +87,9 @@ def _alphas(n: int, r: _Draws):
     a = draw(n)
     bad = (a > ALPHA_REDRAW).all(1)
     for _ in range(MAX_REDRAWS):
-        if not r.count(bad):
+        if not int(bad.sum()):
             break
-        a[bad] = draw(r.count(bad))
+        a[bad] = draw(int(bad.sum()))
         bad = (a > ALPHA_REDRAW).all(1)
     return a[:, 0], a[:, 1]
 
@@ -126,7 +120,7 @@ def random_materials(n: int, seed, max_tilt_deg: float = 40.0, sample_size_mm=(2
     theta = _tilts(n, r, max_tilt_deg, tilt_sigma_deg)
     phi = r.uniform(n) * (2 * math.pi)
     st = r.xp.sin(theta)
-    tilted = r.stack([st * r.xp.cos(phi), st * r.xp.sin(phi), r.xp.cos(theta)], 1)
+    tilted = r.xp.stack([st * r.xp.cos(phi), st * r.xp.sin(phi), r.xp.cos(theta)], 1)
     tangent, _, normal = shading_frame(tilted, r.normal(n, 3))  # an isotropic guess: uniform azimuth
     ax, ay = _alphas(n, r)
     return dict(pos=pos, normal=normal, tangent=tangent, ax=ax, ay=ay,

@@ -192,8 +192,8 @@ def _claim(res, n: int) -> list[str]:
         if a is None or b is None:
             continue
         verdict = "reaches" if a <= b else "does not reach"
-        lines.append(f"- {LABELS[moe].replace('n experts', f'{n} experts')} at # = 12: {a:.3f}; "
-                     f"{LABELS[ldae]} at # = 32: {b:.3f}: the gated network **{verdict}** LDAE with 32 patterns "
+        lines.append(f"- {_label(moe, n)} at # = 12: {a:.3f}; "
+                     f"{_label(ldae, n)} at # = 32: {b:.3f}: the gated network **{verdict}** LDAE with 32 patterns "
                      f"({100 * (a / b - 1):+.1f} %).")
     return lines
 
@@ -205,6 +205,11 @@ def _write_csv(path: Path, results: list) -> None:
         f.write(",".join(cols) + "\n")
         for r in results:
             f.write(",".join("" if r.get(c) is None else str(r.get(c)) for c in cols) + "\n")
+
+
+def _label(method: str, n: int) -> str:
+    """The method's label with the sweep's expert count filled in."""
+    return LABELS[method].replace("n experts", f"{n} experts").replace("n/2", f"{n // 2}")
 
 
 def _cell(results, method, k, key="val_loss", fmt="{:.3f}"):
@@ -229,8 +234,7 @@ def write_doc(summary: dict, doc_path: Path, pattern_counts, ablation_patterns) 
     for i, m in enumerate(METHODS):
         pts = [(r["n_patterns"], r["val_loss"]) for r in res if r["method"] == m and r["status"] == "ok"]
         if pts:
-            ax.plot(*zip(*pts), "o--" if m.endswith("pcainit") else "o-", label=LABELS[m].replace("n experts", f"{n} experts")
-                    .replace("n/2", f"{n // 2}"), color=f"C{i}")
+            ax.plot(*zip(*pts), "o--" if m.endswith("pcainit") else "o-", label=_label(m, n), color=f"C{i}")
     ax.set_xlabel("# physical patterns")
     ax.set_ylabel("validation loss (Eq. 3, top-1)")
     ax.set_yscale("log")
@@ -247,11 +251,11 @@ def write_doc(summary: dict, doc_path: Path, pattern_counts, ablation_patterns) 
     sep = "|---|" + "---|" * len(pattern_counts)
     lines = [head, sep]
     for m in METHODS:
-        label = LABELS[m].replace("n experts", f"{n} experts").replace("n/2", f"{n // 2}")
+        label = _label(m, n)
         lines.append(f"| {label} | " + " | ".join(_cell(res, m, k) for k in pattern_counts) + " |")
     parts = [head.replace("method", "method: diffuse / specular terms"), sep]
     for m in METHODS:
-        label = LABELS[m].replace("n experts", f"{n} experts").replace("n/2", f"{n // 2}")
+        label = _label(m, n)
         parts.append(f"| {label} | " + " | ".join(
             f"{_cell(res, m, k, 'val_d')} / {_cell(res, m, k, 'val_s')}" for k in pattern_counts) + " |")
     abl = []
@@ -265,7 +269,7 @@ def write_doc(summary: dict, doc_path: Path, pattern_counts, ablation_patterns) 
             if r["status"] != "ok":
                 abl.append(f"| {LABELS[m]} | {r['status']} | | |")
             else:
-                abl.append(f"| {LABELS[m].replace('n experts', f'{n} experts')} | {r['val_loss']:.3f} | "
+                abl.append(f"| {_label(m, n)} | {r['val_loss']:.3f} | "
                            f"{r['steps_per_s']:.1f} | {r['used_experts']} / {r['n_experts']} |")
     params = sorted({(r["method"], r["n_experts"], r["decoder_and_gating_params"]) for r in res
                      if r["status"] == "ok" and r["n_patterns"] == pattern_counts[0]})
@@ -309,7 +313,7 @@ def write_doc(summary: dict, doc_path: Path, pattern_counts, ablation_patterns) 
         "Wall clock per network, seconds (its main phase on the shared AE; one torch thread):",
         "",
         head, sep,
-        *[f"| {LABELS[m].replace('n experts', f'{n} experts').replace('n/2', f'{n // 2}')} | "
+        *[f"| {_label(m, n)} | "
           + " | ".join(_cell(res, m, k, "wall_s", "{:.0f}") for k in pattern_counts) + " |" for m in METHODS],
         "",
     ]
