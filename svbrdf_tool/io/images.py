@@ -313,6 +313,17 @@ def write_tiff16(path, image01) -> Path:
                   convert=lambda b: _quantised(b, np.uint16))
 
 
+def write_png_codes(path, codes: np.ndarray, srgb: bool) -> Path:
+    """Write integer codes (uint8 or uint16, (H, W) or (H, W, C)) as a PNG exactly as they are, tagged sRGB or Raw:
+    the file :func:`write_png8` / :func:`write_png16` write for the values ``codes / max``, without their float
+    temporaries (material textures)."""
+    codes = np.asarray(codes)
+    fmt = {np.dtype(np.uint8): "uint8", np.dtype(np.uint16): "uint16"}.get(codes.dtype)
+    if fmt is None:
+        raise TypeError(f"PNG codes must be uint8 or uint16, not {codes.dtype}")
+    return _write(path, codes, fmt, {"oiio:ColorSpace": "sRGB" if srgb else "Raw"})
+
+
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """Linear [0, 1] to sRGB-encoded [0, 1] (IEC 61966-2-1)."""
     x = np.clip(np.asarray(linear, np.float64), 0, 1)

@@ -38,11 +38,11 @@ from pathlib import Path
 import numpy as np
 
 from .._version import __version__
-from ..io.images import write_png8, write_png16
+from ..io.images import write_png_codes
 from ..safety import check_output
 from ._atomic import check_suffix, staged
 from .geometry import sample_quad
-from .textures import Q8, Q16, MaterialTextures, encode_textures, srgb_decode
+from .textures import MaterialTextures, encode_textures
 
 SUFFIXES = (".gltf", ".glb")
 
@@ -71,11 +71,10 @@ def texture_slots(tex: MaterialTextures) -> tuple:
 
 def write_texture_png(path: Path, image: np.ndarray, kind: str) -> Path:
     """Write an integer texture image exactly: ``linear16`` (uint16, Raw) or ``srgb8`` (uint8, sRGB-tagged)."""
-    if kind == "linear16":
-        return write_png16(path, image.astype(np.float64) / Q16)
-    # write_png8(srgb=True) encodes linear values; hand it the linear value of each code so the
-    # stored code is exactly ``image`` (alpha 0/255 maps to itself).
-    return write_png8(path, srgb_decode(image.astype(np.float64) / Q8), srgb=True)
+    if kind not in ("linear16", "srgb8"):
+        raise ValueError(f"unknown texture kind {kind!r}")
+    return write_png_codes(path, image.astype(np.uint16 if kind == "linear16" else np.uint8, copy=False),
+                           srgb=kind == "srgb8")
 
 
 def _pad4(b: bytes, fill: bytes = b"\0") -> bytes:

@@ -172,6 +172,144 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- validation
+ENCODE_BLOCK_TEXELS = 1 << 18
+"""Texels validated and encoded at once (:func:`checked_maps`, :func:`encode_textures`): their float64
+temporaries stay a few tens of MB at any texture size."""
+
+
+def _map_arrays(svbrdf, source) -> tuple[dict, int]:
+    """The five maps of ``svbrdf`` by name, as they are (arrays, or anything read by rows), their shapes checked."""
+    maps = {
+        "diffuse_albedo": (svbrdf.diffuse_albedo, 3),
+        "specular_albedo": (svbrdf.specular_albedo, 3),
+        "normal": (svbrdf.normal, 3),
+        "tangent": (svbrdf.tangent, 3),
+        "roughness": (svbrdf.roughness, 2),
+    }
+    res = None
+    for name, (a, c) in maps.items():
+        shape = tuple(np.shape(a)) if not hasattr(a, "shape") else tuple(a.shape)
+        if len(shape) != 3 or shape[0] != shape[1] or shape[2] != c:
+            raise InputError(f"{name} map has shape {shape}, expected (R, R, {c})", source)
+        if res is None:
+            res = shape[0]
+        elif shape[0] != res:
+            raise InputError(f"{name} map is {shape[0]}x{shape[1]}, other maps are {res}x{res}", source)
+    if res < 1:
+        raise InputError("maps are empty", source)
+    return {name: a for name, (a, _) in maps.items()}, res
+
+
+class _Checks:
+    """The validity checks of :func:`checked_maps`, accumulated over blocks of rows and raised, in a fixed
+    order, with figures over the whole maps (the same messages as one check of whole arrays)."""
+
+    FINITE = ("diffuse_albedo", "specular_albedo", "normal", "tangent", "roughness")
+
+    def __init__(self):
+        self.nonfinite = set()
+        self.bad = dict.fromkeys(("rho_d", "rho_s", "alpha", "n_unit", "t_unit", "n_z", "t_par"), 0)
+        self.lo, self.hi = {}, {}
+        self.clipped = 0
+        self.rho_s_max = np.zeros(3)
+
+    def _range(self, key, values):
+        if values.size:
+            self.lo[key] = min(self.lo.get(key, np.inf), float(values.min()))
+            self.hi[key] = max(self.hi.get(key, -np.inf), float(values.max()))
+
+    def block(self, raw: dict, mask: np.ndarray) -> dict:
+        """Check one block of rows (``raw``: the maps' rows as float64, ``mask`` theirs); return it as
+        :func:`checked_maps` does (normalised, clipped, masked texels neutralised)."""
+        for name in self.FINITE:
+            if not np.all(np.isfinite(raw[name][mask])):
+                self.nonfinite.add(name)
+        rho_d, rho_s, alpha = raw["diffuse_albedo"], raw["specular_albedo"], raw["roughness"]
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            self.bad["rho_d"] += int((mask & np.any((rho_d < -RHO_TOL) | (rho_d > 1 + RHO_TOL), axis=-1)).sum())
+            self._range("rho_d", rho_d[mask])
+            self.bad["rho_s"] += int((mask & np.any(rho_s < -RHO_TOL, axis=-1)).sum())
+            self._range("rho_s", rho_s[mask])
+            self.bad["alpha"] += int((mask & np.any((alpha <= 0) | (alpha > ALPHA_LIMIT), axis=-1)).sum())
+            self._range("alpha", alpha[mask])
+            for key, name in (("n", "normal"), ("t", "tangent")):
+                length = np.linalg.norm(raw[name], axis=-1)
+                self.bad[key + "_unit"] += int((mask & (np.abs(length - 1) > UNIT_TOL)).sum())
+                self._range(key + "_unit", length[mask])
+            n = _unit(raw["normal"])
+            self.bad["n_z"] += int((mask & (n[..., 2] < MIN_NORMAL_Z)).sum())
+            t = raw["tangent"]
+            t = t - np.sum(t * n, axis=-1, keepdims=True) * n
+            self.bad["t_par"] += int((mask & (np.linalg.norm(t, axis=-1) < 1e-3)).sum())
+            t = _unit(t)
+        self.clipped += int((mask & (np.any((rho_d < 0) | (rho_d > 1), axis=-1) | np.any(rho_s < 0, axis=-1))).sum())
+        m3 = mask[..., None]
+        out = {
+            "rho_d": np.where(m3, np.clip(rho_d, 0.0, 1.0), 0.0),
+            "rho_s": np.where(m3, np.maximum(rho_s, 0.0), 0.0),
+            "n": np.where(m3, n, np.array([0.0, 0.0, 1.0])),
+            "t": np.where(m3, t, np.array([1.0, 0.0, 0.0])),
+            "ax": np.where(mask, alpha[..., 0], 1.0),
+            "ay": np.where(mask, alpha[..., 1], 1.0),
+        }
+        if mask.any():
+            self.rho_s_max = np.maximum(self.rho_s_max, out["rho_s"][mask].max(axis=0))
+        return out
+
+    @property
+    def failed(self) -> bool:
+        """Whether some check has failed so far (:meth:`raise_any` will raise)."""
+        return bool(self.nonfinite) or any(self.bad.values())
+
+    def raise_any(self, source) -> None:
+        """Raise :class:`InputError` for the first failed check, in the order of :func:`checked_maps`."""
+        for name in self.FINITE:
+            if name in self.nonfinite:
+                raise InputError(f"{name} map holds NaN or Inf in valid texels", source)
+        b, lo, hi = self.bad, self.lo, self.hi
+        if b["rho_d"]:
+            raise InputError(f"diffuse_albedo outside [0, 1] in {b['rho_d']} texels "
+                             f"(range {lo['rho_d']:.4g}..{hi['rho_d']:.4g})", source)
+        if b["rho_s"]:
+            raise InputError(f"specular_albedo is negative in {b['rho_s']} texels (min {lo['rho_s']:.4g})", source)
+        if b["alpha"]:
+            raise InputError(f"roughness (ax, ay) outside (0, 1] in {b['alpha']} texels "
+                             f"(range {lo['alpha']:.4g}..{hi['alpha']:.4g})", source)
+        for key, name in (("n", "normal"), ("t", "tangent")):
+            if b[key + "_unit"]:
+                raise InputError(f"{name} map is not unit length in {b[key + '_unit']} texels "
+                                 f"(|v| {lo[key + '_unit']:.4g}..{hi[key + '_unit']:.4g})", source)
+        if b["n_z"]:
+            raise InputError(f"normal points into the sample (z <= 0) in {b['n_z']} texels", source)
+        if b["t_par"]:
+            raise InputError(f"tangent is parallel to the normal in {b['t_par']} texels", source)
+
+
+def _checked_blocks(svbrdf, source):
+    """``(checks, mask, size, blocks)``: the maps' whole-map checks (shapes, mask, sample size) done, and a
+    generator of ``(rows, block)`` over blocks of rows, each block checked into ``checks``
+    (:meth:`_Checks.block`); call ``checks.raise_any`` once it is exhausted."""
+    maps, res = _map_arrays(svbrdf, source)
+    mask = np.asarray(svbrdf.mask, bool)
+    if mask.shape != (res, res):
+        raise InputError(f"mask has shape {mask.shape}, maps are {res}x{res}", source)
+    if not mask.any():
+        raise InputError("mask is empty: no valid texel to export", source)
+    size = np.asarray(svbrdf.sample_size_mm, np.float64).ravel()
+    if size.shape != (2,) or not np.all(np.isfinite(size)) or np.any(size <= 0):
+        raise InputError(f"sample_size_mm must be two positive numbers, got {size.tolist()}", source)
+    checks = _Checks()
+    step = max(1, ENCODE_BLOCK_TEXELS // res)
+
+    def blocks():
+        for r0 in range(0, res, step):
+            rows = slice(r0, min(r0 + step, res))
+            raw = {name: np.asarray(a[rows], np.float64) for name, a in maps.items()}
+            yield rows, checks.block(raw, mask[rows])
+
+    return checks, mask, size, blocks()
+
+
 def checked_maps(svbrdf, source=None) -> dict:
     """Validate an SVBRDF's maps and return float64 copies with masked texels neutralised.
 
@@ -183,92 +321,14 @@ def checked_maps(svbrdf, source=None) -> dict:
 
     Returns a dict of (R, R, ...) float64 arrays ``rho_d, rho_s, n, t, ax, ay``, the bool
     ``mask``, ``sample_size_mm`` and ``clipped_texels``; masked-out texels hold rho = 0,
-    n = +z, t = +x, ax = ay = 1.
+    n = +z, t = +x, ax = ay = 1.  (:func:`encode_textures` runs the same checks a block of rows
+    at a time, without these whole copies.)
     """
-    maps = {
-        "diffuse_albedo": (svbrdf.diffuse_albedo, 3),
-        "specular_albedo": (svbrdf.specular_albedo, 3),
-        "normal": (svbrdf.normal, 3),
-        "tangent": (svbrdf.tangent, 3),
-        "roughness": (svbrdf.roughness, 2),
-    }
-    res = None
-    for name, (a, c) in maps.items():
-        a = np.asarray(a)
-        if a.ndim != 3 or a.shape[0] != a.shape[1] or a.shape[2] != c:
-            raise InputError(f"{name} map has shape {a.shape}, expected (R, R, {c})", source)
-        if res is None:
-            res = a.shape[0]
-        elif a.shape[0] != res:
-            raise InputError(f"{name} map is {a.shape[0]}x{a.shape[1]}, other maps are {res}x{res}", source)
-    if res < 1:
-        raise InputError("maps are empty", source)
-    mask = np.asarray(svbrdf.mask, bool)
-    if mask.shape != (res, res):
-        raise InputError(f"mask has shape {mask.shape}, maps are {res}x{res}", source)
-    if not mask.any():
-        raise InputError("mask is empty: no valid texel to export", source)
-    size = np.asarray(svbrdf.sample_size_mm, np.float64).ravel()
-    if size.shape != (2,) or not np.all(np.isfinite(size)) or np.any(size <= 0):
-        raise InputError(f"sample_size_mm must be two positive numbers, got {size.tolist()}", source)
-
-    m3 = mask[..., None]
-    out = {}
-    for key, name in (("rho_d", "diffuse_albedo"), ("rho_s", "specular_albedo"), ("n", "normal"),
-                      ("t", "tangent"), ("alpha", "roughness")):
-        a = np.asarray(maps[name][0], np.float64)
-        if not np.all(np.isfinite(a[mask])):
-            raise InputError(f"{name} map holds NaN or Inf in valid texels", source)
-        out[key] = a
-
-    rho_d = out["rho_d"]
-    bad = mask & np.any((rho_d < -RHO_TOL) | (rho_d > 1 + RHO_TOL), axis=-1)
-    if bad.any():
-        raise InputError(f"diffuse_albedo outside [0, 1] in {int(bad.sum())} texels "
-                         f"(range {rho_d[mask].min():.4g}..{rho_d[mask].max():.4g})", source)
-    rho_s = out["rho_s"]
-    bad = mask & np.any(rho_s < -RHO_TOL, axis=-1)
-    if bad.any():
-        raise InputError(f"specular_albedo is negative in {int(bad.sum())} texels (min {rho_s[mask].min():.4g})", source)
-    alpha = out["alpha"]
-    bad = mask & np.any((alpha <= 0) | (alpha > ALPHA_LIMIT), axis=-1)
-    if bad.any():
-        raise InputError(f"roughness (ax, ay) outside (0, 1] in {int(bad.sum())} texels "
-                         f"(range {alpha[mask].min():.4g}..{alpha[mask].max():.4g})", source)
-
-    n = out["n"]
-    for key, name in (("n", "normal"), ("t", "tangent")):
-        length = np.linalg.norm(out[key], axis=-1)
-        bad = mask & (np.abs(length - 1) > UNIT_TOL)
-        if bad.any():
-            raise InputError(f"{name} map is not unit length in {int(bad.sum())} texels "
-                             f"(|v| {length[mask].min():.4g}..{length[mask].max():.4g})", source)
-    n = _unit(n)
-    bad = mask & (n[..., 2] < MIN_NORMAL_Z)
-    if bad.any():
-        raise InputError(f"normal points into the sample (z <= 0) in {int(bad.sum())} texels", source)
-    t = out["t"]
-    t = t - np.sum(t * n, axis=-1, keepdims=True) * n
-    tl = np.linalg.norm(t, axis=-1)
-    bad = mask & (tl < 1e-3)
-    if bad.any():
-        raise InputError(f"tangent is parallel to the normal in {int(bad.sum())} texels", source)
-    t = _unit(t)
-
-    clipped = mask & (np.any((rho_d < 0) | (rho_d > 1), axis=-1) | np.any(rho_s < 0, axis=-1))
-    ez = np.array([0.0, 0.0, 1.0])
-    ex = np.array([1.0, 0.0, 0.0])
-    return {
-        "clipped_texels": int(clipped.sum()),
-        "rho_d": np.where(m3, np.clip(rho_d, 0.0, 1.0), 0.0),
-        "rho_s": np.where(m3, np.maximum(rho_s, 0.0), 0.0),
-        "n": np.where(m3, n, ez),
-        "t": np.where(m3, t, ex),
-        "ax": np.where(mask, alpha[..., 0], 1.0),
-        "ay": np.where(mask, alpha[..., 1], 1.0),
-        "mask": mask,
-        "sample_size_mm": size,
-    }
+    checks, mask, size, blocks = _checked_blocks(svbrdf, source)
+    parts = [block for _, block in blocks]
+    checks.raise_any(source)
+    out = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return {"clipped_texels": checks.clipped, **out, "mask": mask, "sample_size_mm": size}
 
 
 # ---------------------------------------------------------------- encode / decode
@@ -283,61 +343,76 @@ def encode_textures(svbrdf, source=None, anisotropy: str = "auto") -> MaterialTe
     code is 0; ``"always"`` carries it regardless; ``"never"`` drops it and stores the isotropic
     compromise ``(ax ay)^(1/4)`` as the roughness instead of ``sqrt(a_min)`` -- for viewers
     whose anisotropic lobe ignores the normal map (docs/materials.md).
+
+    Works a block of rows at a time (:data:`ENCODE_BLOCK_TEXELS`): besides the integer textures it
+    returns (39 bytes per texel), its memory does not grow with the maps, which may be anything read
+    by rows (:class:`~svbrdf_tool.io.images.RowImage`); the specular colour, scaled by the maximum of
+    rho_s, takes a second pass over that map.
     """
     if anisotropy not in ANISOTROPY_MODES:
         raise InputError(f"anisotropy must be one of {', '.join(ANISOTROPY_MODES)}; got {anisotropy!r}")
     mode = anisotropy
-    m = checked_maps(svbrdf, source)
-    n, t = m["n"], m["t"]
-    b = np.cross(n, t)
-    roughness, strength, x_larger = anisotropy_from_alphas(m["ax"], m["ay"])
-    d3 = np.where(x_larger[..., None], t, b)  # axis of the larger alpha, perpendicular to n
-    d2 = d3[..., :2]
-    dl = np.linalg.norm(d2, axis=-1, keepdims=True)
-    # d is perpendicular to n (n.z > 0), so its projection onto the quad plane is never 0
-    # unless n is nearly horizontal; fall back to +x there (strength is meaningless then).
-    d2 = np.where(dl > 1e-9, d2 / np.maximum(dl, 1e-30), np.array([1.0, 0.0]))
-
-    res = n.shape[0]
-    one = np.ones((res, res))
-    zero = np.zeros((res, res))
-    mask = m["mask"]
+    checks, mask, _, blocks = _checked_blocks(svbrdf, source)
+    res = mask.shape[0]
     masked = not bool(mask.all())
+    tex = {key: np.empty((res, res, c), dtype) for key, c, dtype in (
+        ("base_color", 4 if masked else 3, np.uint8), ("metallic_roughness", 3, np.uint16), ("normal", 3, np.uint16),
+        ("anisotropy", 3, np.uint16), ("specular_color", 3, np.uint8), ("openpbr_roughness", 3, np.uint16),
+        ("openpbr_tangent", 3, np.uint16))}
+    tex["preview_roughness"] = np.empty((res, res), np.uint16)
+    strength_code, alpha_lo, alpha_hi = 0, np.inf, -np.inf
+    for rows, m in blocks:
+        if checks.failed:  # the maps will be refused: check the remaining rows for the message, encode nothing
+            continue
+        valid = mask[rows]
+        n, t = m["n"], m["t"]
+        b = np.cross(n, t)
+        roughness, strength, x_larger = anisotropy_from_alphas(m["ax"], m["ay"])
+        d3 = np.where(x_larger[..., None], t, b)  # axis of the larger alpha, perpendicular to n
+        d2 = d3[..., :2]
+        dl = np.linalg.norm(d2, axis=-1, keepdims=True)
+        # d is perpendicular to n (n.z > 0), so its projection onto the quad plane is never 0
+        # unless n is nearly horizontal; fall back to +x there (strength is meaningless then).
+        d2 = np.where(dl > 1e-9, d2 / np.maximum(dl, 1e-30), np.array([1.0, 0.0]))
+        one, zero = np.ones(valid.shape), np.zeros(valid.shape)
+        tex["base_color"][rows, :, :3] = _q8_srgb(m["rho_d"])
+        if masked:
+            tex["base_color"][rows, :, 3] = np.where(valid, Q8, 0)
+        aniso = tex["anisotropy"][rows] = _q16(np.concatenate([d2 * 0.5 + 0.5, strength[..., None]], -1))
+        if valid.any():
+            strength_code = max(strength_code, int(aniso[..., 2][valid].max()))
+            alpha_lo = min(alpha_lo, float(m["ax"][valid].min()), float(m["ay"][valid].min()))
+            alpha_hi = max(alpha_hi, float(m["ax"][valid].max()), float(m["ay"][valid].max()))
+        preview = np.sqrt(np.sqrt(m["ax"] * m["ay"]))  # alpha = sqrt(ax ay), roughness = sqrt(alpha)
+        if mode == "never":
+            roughness = preview
+        r_open, a_open = openpbr_from_alphas(m["ax"], m["ay"])
+        tex["metallic_roughness"][rows] = _q16(np.stack([one, roughness, zero], -1))
+        tex["normal"][rows] = _q16(n * 0.5 + 0.5)
+        tex["preview_roughness"][rows] = _q16(preview)
+        tex["openpbr_roughness"][rows] = _q16(np.stack([r_open, a_open, zero], -1))
+        tex["openpbr_tangent"][rows] = _q16(d3 * 0.5 + 0.5)
+    checks.raise_any(source)
 
-    base = _q8_srgb(m["rho_d"])
-    if masked:
-        base = np.concatenate([base, np.where(mask, Q8, 0).astype(np.uint8)[..., None]], -1)
-
-    rho_s = m["rho_s"]
-    factor = rho_s[mask].max(axis=0) if mask.any() else np.zeros(3)
-    factor = np.asarray(factor, np.float64)
-    spec01 = np.where(factor > 0, rho_s / np.where(factor > 0, factor, 1.0), 0.0)
-
-    anisotropy = _q16(np.concatenate([d2 * 0.5 + 0.5, strength[..., None]], -1))
-    preview = np.sqrt(np.sqrt(m["ax"] * m["ay"]))  # alpha = sqrt(ax ay), roughness = sqrt(alpha)
-    carried = {"auto": bool(anisotropy[..., 2][mask].max() > 0), "always": True, "never": False}[mode]
-    if mode == "never":
-        roughness = preview
-    r_open, a_open = openpbr_from_alphas(m["ax"], m["ay"])
+    factor = np.asarray(checks.rho_s_max, np.float64)  # per channel, over the valid texels
+    rho_s_map = svbrdf.specular_albedo
+    step = max(1, ENCODE_BLOCK_TEXELS // res)
+    for r0 in range(0, res, step):
+        rows = slice(r0, min(r0 + step, res))
+        rho_s = np.where(mask[rows][..., None], np.maximum(np.asarray(rho_s_map[rows], np.float64), 0.0), 0.0)
+        tex["specular_color"][rows] = _q8_srgb(np.where(factor > 0, rho_s / np.where(factor > 0, factor, 1.0), 0.0))
+    carried = {"auto": strength_code > 0, "always": True, "never": False}[mode]
     return MaterialTextures(
-        base_color=base,
-        metallic_roughness=_q16(np.stack([one, roughness, zero], -1)),
-        normal=_q16(n * 0.5 + 0.5),
-        anisotropy=anisotropy,
-        specular_color=_q8_srgb(spec01),
+        **tex,
         specular_color_factor=factor,
-        preview_roughness=_q16(preview),
         masked=masked,
         anisotropic=carried,
-        openpbr_roughness=_q16(np.stack([r_open, a_open, zero], -1)),
-        openpbr_tangent=_q16(d3 * 0.5 + 0.5),
         stats={
             "resolution": int(res),
             "valid_texels": int(mask.sum()),
-            "alpha_range": [float(min(m["ax"][mask].min(), m["ay"][mask].min())),
-                            float(max(m["ax"][mask].max(), m["ay"][mask].max()))],
+            "alpha_range": [alpha_lo, alpha_hi],
             "specular_albedo_max": [float(v) for v in factor],
-            "albedo_clipped_texels": m["clipped_texels"],
+            "albedo_clipped_texels": checks.clipped,
         },
     )
 
