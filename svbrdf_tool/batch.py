@@ -32,6 +32,7 @@ from .capture.ingest import physical_memory_bytes
 from .errors import InputError, SvbrdfError
 from .outdir import salvage_temp_folders
 from .outputs.report_html import write_batch_summary_html
+from .outputs.textures import DEFAULT_TEXTURE_SIZE
 from .reconstruct import CHUNKS_DIR, memory_needed, reconstruct_to_folder, reconstruction_inputs
 from .safety import check_output
 from .schema import read_json
@@ -188,7 +189,9 @@ def batch(
     if executor == "ray":
         kwargs.update(executor="ray", address=address)
     if jobs > 1 and executor == "local" and len(todo) > 1:
-        _check_jobs_memory(min(jobs, len(todo)), scans[todo[0]], reconstruct_kwargs.get("resolution", 1024))
+        _check_jobs_memory(min(jobs, len(todo)), scans[todo[0]], reconstruct_kwargs.get("resolution", 1024),
+                           reconstruct_kwargs.get("texture_size", DEFAULT_TEXTURE_SIZE)
+                           if reconstruct_kwargs.get("materials", True) else 0)
         kwargs.setdefault("workers", 1)
         # spawn, not fork: this process may already hold ONNX Runtime / BLAS thread pools,
         # and a forked child can deadlock on a lock one of their threads held
@@ -224,7 +227,7 @@ def batch(
     return result
 
 
-def _check_jobs_memory(jobs: int, scan: str, resolution) -> None:
+def _check_jobs_memory(jobs: int, scan: str, resolution, texture_size: int | None = DEFAULT_TEXTURE_SIZE) -> None:
     """Refuse ``jobs`` reconstructions at once whose memory together (:func:`~svbrdf_tool.reconstruct.memory_needed`
     each) exceeds this machine's: each job checks only its own, as if it ran alone."""
     if not isinstance(resolution, int) or isinstance(resolution, bool) or resolution < 1:
@@ -233,7 +236,8 @@ def _check_jobs_memory(jobs: int, scan: str, resolution) -> None:
         n_patterns = load_scan(scan).n_patterns  # headers only
     except SvbrdfError:
         return  # that scan fails on its own; the others are checked by their runs
-    need, have = jobs * memory_needed(resolution, n_patterns, in_memory=False), physical_memory_bytes()
+    need = jobs * memory_needed(resolution, n_patterns, in_memory=False, texture_size=texture_size)
+    have = physical_memory_bytes()
     if have is not None and need > have:
         raise InputError(f"--jobs {jobs} at {resolution}x{resolution} needs about {need / 2**30:.1f} GiB of memory "
                          f"({jobs} x {need / jobs / 2**30:.1f} GiB), more than this machine's {have / 2**30:.1f} GiB; "

@@ -181,13 +181,15 @@ glTF/USD/OpenPBR textures' temporaries, with the maps' blocks of rows; (1,958 - 
 (436 bytes) measured at 4096² by ``benchmarks/bench_io.py`` (a 200 MB process of its own, 16 MB of masks)."""
 
 
-def memory_needed(resolution: int, n_patterns: int, in_memory: bool = True) -> int:
+def memory_needed(resolution: int, n_patterns: int, in_memory: bool = True,
+                  texture_size: int | None = DEFAULT_TEXTURE_SIZE) -> int:
     """Bytes of memory a reconstruction at ``resolution`` with ``n_patterns`` patterns needs at its peak, about.
 
     ``in_memory``: the measurements held in memory (:func:`reconstruct`), whose peak grows with
     them and with the maps it returns; else in a file and the outputs written from the chunk store
     (:func:`reconstruct_to_folder`): the peak is that of the chunks or of the output stage, whichever is
-    higher, and beyond them 2 bytes per texel.
+    higher, and beyond them 2 bytes per texel.  The output stage holds the maps reduced to the material
+    textures' size (``texture_size`` per side, None: the maps' own; 0: no materials).
 
     >>> round(memory_needed(1024, 12) / 2**30, 1), round(memory_needed(4096, 12) / 2**30, 1)
     (2.2, 5.9)
@@ -197,20 +199,22 @@ def memory_needed(resolution: int, n_patterns: int, in_memory: bool = True) -> i
     R = int(resolution)
     if in_memory:
         return MEMORY_BASE_BYTES + R ** 2 * (12 * int(n_patterns) + MEMORY_BYTES_PER_TEXEL)
-    textures = min(R, DEFAULT_TEXTURE_SIZE) ** 2
+    textures = reduced_size(R, texture_size) ** 2 if texture_size != 0 else 0
     outputs = OUTPUT_BASE_BYTES + textures * MATERIAL_BYTES_PER_TEXTURE_TEXEL
     return max(MEMORY_BASE_BYTES, outputs) + R ** 2 * FOLDER_BYTES_PER_TEXEL
 
 
-def _check_run_memory(resolution: int, scan, in_memory: bool = True) -> None:
+def _check_run_memory(resolution: int, scan, in_memory: bool = True,
+                      texture_size: int | None = DEFAULT_TEXTURE_SIZE) -> None:
     """Refuse, before any pixel is read, a resolution whose maps would not fit in this machine's memory (a run
     that would otherwise die after hours of work)."""
-    need = memory_needed(resolution, scan.n_patterns, in_memory)
+    need = memory_needed(resolution, scan.n_patterns, in_memory, texture_size)
     have = physical_memory_bytes()
     if have is not None and need > have:
+        hint = "use a lower resolution" if in_memory or texture_size == 0 else "use a lower resolution or --texture-size"
         raise InputError(
             f"a {resolution}x{resolution} reconstruction needs about {need / 2**30:.1f} GiB of memory, more than "
-            f"this machine's {have / 2**30:.1f} GiB; use a lower resolution", scan.manifest_path)
+            f"this machine's {have / 2**30:.1f} GiB; {hint}", scan.manifest_path)
 
 
 MAP_DEFAULTS = {"normal": (0.0, 0.0, 1.0), "tangent": (1.0, 0.0, 0.0), "roughness": (0.5, 0.5)}
@@ -340,7 +344,8 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
     scan = capture.load_scan(scan_dir, patterns=patterns)  # headers only: cheap
     net.check(scan.device, scan.patterns_sha256, source=Path(scan_dir))  # refuse a mismatch before reading pixels
     _check_model_memory(net, scan.device)
-    _check_run_memory(cfg.resolution, scan, in_memory=scratch_dir is None)
+    # with scratch_dir the caller writes the outputs and checks their memory (reconstruct_to_folder)
+    _check_run_memory(cfg.resolution, scan, in_memory=scratch_dir is None, texture_size=0)
     meas = capture.ingest(scan, resolution=cfg.resolution, progress=progress,
                           out=None if scratch_dir is None else Path(scratch_dir) / MEASUREMENTS_FILE)
     timer.add("ingest", time.perf_counter() - t0)
@@ -530,8 +535,9 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, config: ReconstructConf
     cfg = resolve_config(config, **kwargs)
     with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs, keep=CHUNKS_DIR, resume=resume) as tmp:
         store_dir = tmp / CHUNKS_DIR
-        n_patterns = capture.load_scan(scan_dir, patterns=run_kwargs.get("patterns")).n_patterns  # headers only
-        check_disk(tmp, cfg.resolution, materials, held=_tree_bytes(store_dir), n_patterns=n_patterns)
+        scan = capture.load_scan(scan_dir, patterns=run_kwargs.get("patterns"))  # headers only
+        _check_run_memory(cfg.resolution, scan, in_memory=False, texture_size=texture_size if materials else 0)
+        check_disk(tmp, cfg.resolution, materials, held=_tree_bytes(store_dir), n_patterns=scan.n_patterns)
         rec = run(scan_dir, model, cfg, store_dir=store_dir, resume=resume, scratch_dir=tmp, **run_kwargs)
         shutdown_idle_pool()  # the fit is done: its workers and shared memory (0.4 GB) go before the outputs
         write_outputs(tmp, rec, scan_dir, materials=materials, texture_size=texture_size)

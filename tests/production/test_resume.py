@@ -211,6 +211,24 @@ def test_too_little_memory_is_refused_before_any_pixel_is_read(capfd, prod_scan,
     assert rec.memory_needed(8192, 12, in_memory=False) < 3 * 10**9 < 17 << 30 < rec.memory_needed(8192, 12)
 
 
+def test_full_size_material_textures_count_in_the_memory_check(capfd, prod_scan, prod_model, tmp_path, monkeypatch):
+    """--texture-size 8192 at 8192² holds the maps whole for the materials: refused where the default size fits."""
+    import svbrdf_tool.capture as capture
+    import svbrdf_tool.reconstruct as rec
+
+    n = capture.load_scan(prod_scan).n_patterns
+    default, full = rec.memory_needed(8192, n, in_memory=False), rec.memory_needed(8192, n, False, texture_size=8192)
+    assert rec.memory_needed(8192, n, False, texture_size=0) <= default < full
+    assert rec.memory_needed(8192, n, False, texture_size=None) == full  # None: the maps' own size
+    monkeypatch.setattr(rec, "physical_memory_bytes", lambda: (default + full) // 2)
+    monkeypatch.setattr(rec, "check_disk", lambda *a, **k: None)
+    monkeypatch.setattr(capture, "ingest", lambda *a, **k: pytest.fail("pixels were read"))
+    code, _, err = run_cli(capfd, "reconstruct", prod_scan, "-o", tmp_path / "out", "--model", prod_model,
+                           "--resolution", 8192, "--texture-size", 8192, "-q")
+    assert_one_line(code, err, "scan.json", f"about {full / 2**30:.1f} GiB of memory", "--texture-size")
+    assert not (tmp_path / "out").exists() and leftovers(tmp_path) == []
+
+
 def _two_stored_chunks(folder: Path) -> dict:
     from svbrdf_tool.chunkstore import DiskStore
 
