@@ -323,20 +323,24 @@ def add_latent_transform(g: GraphBuilder, z, w, specular_leds: bool):
         return diffuse, _panel_specular(g, h, Ws, bs, w, specular_leds)
     if not specular_leds:
         return diffuse, add_specular(g, h, Ws, bs)
-    # If(specular_leds is empty): all LEDs, else only the listed ones (columns gathered).
-    t = GraphBuilder("all_leds.")
-    y_all = add_specular(t, h, Ws, bs)
-    then_graph = helper.make_graph(t.nodes, "all_leds", [], [helper.make_tensor_value_info(y_all, TensorProto.FLOAT, None)],
-                                   t.inits)
-    s = GraphBuilder("some_leds.")
-    Wsub = s.op("Gather", [Ws, INPUT_SPECULAR_LEDS], "W_sub", axis=1)
-    bsub = s.op("Gather", [bs, INPUT_SPECULAR_LEDS], "b_sub", axis=0)
-    y_sub = add_specular(s, h, Wsub, bsub)
-    else_graph = helper.make_graph(s.nodes, "some_leds", [], [helper.make_tensor_value_info(y_sub, TensorProto.FLOAT, None)],
-                                   s.inits)
+    # the listed LEDs' columns gathered before the product: only those are computed
+    return diffuse, _if_all_leds(
+        g, lambda t: add_specular(t, h, Ws, bs),
+        lambda s: add_specular(s, h, s.op("Gather", [Ws, INPUT_SPECULAR_LEDS], "W_sub", axis=1),
+                               s.op("Gather", [bs, INPUT_SPECULAR_LEDS], "b_sub", axis=0)))
+
+
+def _if_all_leds(g: GraphBuilder, all_leds, some_leds):
+    """``If(specular_leds is empty)``: the output ``all_leds(builder)`` builds, else ``some_leds(builder)``'s
+    (each callable adds its nodes to the branch's own builder and returns its output's name)."""
+    branches = {}
+    for key, tag, build in (("then_branch", "all_leds", all_leds), ("else_branch", "some_leds", some_leds)):
+        b = GraphBuilder(f"{tag}.")
+        out = build(b)
+        branches[key] = helper.make_graph(b.nodes, tag, [], [helper.make_tensor_value_info(out, TensorProto.FLOAT, None)],
+                                          b.inits)
     empty = g.op("Equal", [g.op("Size", [INPUT_SPECULAR_LEDS]), g.const("leds.zero", np.array(0, np.int64))], "all")
-    spec = g.op("If", [empty], "specular_sel", then_branch=then_graph, else_branch=else_graph)
-    return diffuse, spec
+    return g.op("If", [empty], "specular_sel", **branches)
 
 
 def _panel_specular(g: GraphBuilder, h, Ws, bs, w, specular_leds: bool):
@@ -364,17 +368,9 @@ def _panel_specular(g: GraphBuilder, h, Ws, bs, w, specular_leds: bool):
     cells = w["led_cell"]
     if not np.array_equal(cells, np.arange(cells.size)):
         y = g.op("Gather", [y, g.const("latent.led_cell", cells)], "specular_cells", axis=1)
-    if specular_leds:  # If(specular_leds is empty): all LEDs, else the listed ones
-        t = GraphBuilder("all_leds.")
-        y_all = t.op("Identity", [y], "y_all")
-        s = GraphBuilder("some_leds.")
-        y_sub = s.op("Gather", [y, INPUT_SPECULAR_LEDS], "y_sub", axis=1)
-        branches = {k: helper.make_graph(b.nodes, k, [], [helper.make_tensor_value_info(o_, TensorProto.FLOAT, None)],
-                                         b.inits)
-                    for k, b, o_ in (("then_branch", t, y_all), ("else_branch", s, y_sub))}
-        empty = g.op("Equal", [g.op("Size", [INPUT_SPECULAR_LEDS]), g.const("leds.zero", np.array(0, np.int64))],
-                     "all")
-        y = g.op("If", [empty], "specular_sel", **branches)
+    if specular_leds:  # all LEDs, else the listed ones gathered
+        y = _if_all_leds(g, lambda t: t.op("Identity", [y], "y_all"),
+                         lambda s: s.op("Gather", [y, INPUT_SPECULAR_LEDS], "y_sub", axis=1))
     return _expm1_of_double(g, g.op("Mul", [y, g.const("latent.half", np.float32(0.5))], "specular_half"))
 
 
