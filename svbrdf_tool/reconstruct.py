@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from . import capture
+from ._heap import resident_bytes, trim_heap
 from .capture.ingest import MeasurementFile, physical_memory_bytes
 from .chunks import TEXEL_BYTES, TEXEL_FIELDS, ChunkProcessor, ChunkTotals, aligned_chunk, chunk_slices
 from .blockwise import GridRows
@@ -162,6 +163,10 @@ def _check_model_memory(net, device) -> None:
 MEMORY_BASE_BYTES = 2000 << 20
 """Peak memory of a reconstruction besides what grows with the texels: the model, the two specular buffers of
 the pipelined chunks (2 x 8,192 x 12,288 float32), the fitting workers (docs/performance.md)."""
+HEAP_HEADROOM_BYTES = 1792 << 20
+"""What the chunks may add to the resident set the run had when they started before the heap's free pages are
+given back (:func:`svbrdf_tool._heap.trim_heap`, checked after each chunk): above what a 1024² run's chunks
+add (1.4-1.6 GB), so that it never trims, and where it bounds a long run's heap fragmentation (docs/performance.md)."""
 MEMORY_BYTES_PER_TEXEL = 110
 """With the measurements in memory (:func:`reconstruct`): peak memory per texel besides them (12 bytes per
 pattern): the texel positions, the masks and the maps assembled after the measurements are freed; with the
@@ -174,11 +179,12 @@ chunks, the store's reads and the outputs' blocks of rows are bounded by the chu
 OUTPUT_BASE_BYTES = 420 << 20
 """What the main process of a folder run holds when its output stage starts, the fit's pool ended
 (:func:`~svbrdf_tool.fitting.shutdown_idle_pool`): 417 MB measured at 128² (docs/performance.md)."""
-MATERIAL_BYTES_PER_TEXTURE_TEXEL = 440
+MATERIAL_BYTES_PER_TEXTURE_TEXEL = 140
 """The output stage's memory per texel of the material textures (at most
-:data:`~svbrdf_tool.outputs.textures.DEFAULT_TEXTURE_SIZE` per side): the maps reduced to that size and the
-glTF/USD/OpenPBR textures' temporaries, with the maps' blocks of rows; (1,958 - 200 - 16) MB over 2048² texels
-(436 bytes) measured at 4096² by ``benchmarks/bench_io.py`` (a 200 MB process of its own, 16 MB of masks)."""
+:data:`~svbrdf_tool.outputs.textures.DEFAULT_TEXTURE_SIZE` per side by default): the maps reduced to that size
+(float32), the integer textures they are encoded into a block of rows at a time and the PNG writers' buffers;
+(757 - 200 - 16) MiB over 2048² texels (135 bytes) measured at 4096² by ``benchmarks/bench_io.py`` (a 200 MB
+process of its own, 16 MB of masks; 808 MiB at 8192², the masks 48 MiB more)."""
 
 
 def memory_needed(resolution: int, n_patterns: int, in_memory: bool = True,
@@ -194,7 +200,7 @@ def memory_needed(resolution: int, n_patterns: int, in_memory: bool = True,
     >>> round(memory_needed(1024, 12) / 2**30, 1), round(memory_needed(4096, 12) / 2**30, 1)
     (2.2, 5.9)
     >>> [round(memory_needed(r, 12, in_memory=False) / 2**30, 2) for r in (1024, 2048, 4096, 8192)]
-    [1.96, 2.14, 2.16, 2.25]
+    [1.96, 1.96, 1.98, 2.08]
     """
     R = int(resolution)
     if in_memory:
@@ -397,11 +403,13 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
         results = run_chunks(model_dir, device, patterns_arr, n_experts, chunks, address=address, threads=1,
                              sparse=cfg.sparse, refine=cfg.refine, fit_config=cfg.fit)
     first = store.done
+    heap_bound = (resident_bytes() or 0) + HEAP_HEADROOM_BYTES
     try:
         with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar, contextlib.closing(results):
             bar.update(sum(sl.stop - sl.start for sl in slices[:first]))
             for i, (sl, res) in enumerate(zip(todo, results), start=first):
                 store.write(i, sl.start, res)
+                trim_heap(heap_bound)  # the heap's holes, left by chunks of other sizes, go back to the system
                 bar.update(sl.stop - sl.start)
     finally:
         store.close()

@@ -26,7 +26,7 @@ SOURCES = {"svbrdf_tool": ROOT / "svbrdf_tool", "svbrdf_tool.export": ROOT / "mo
 # modules and subpackages of svbrdf_tool it holds ("" is the package's own __init__, the library's
 # entry points).  A module may import from its own stage (without a cycle) and from earlier ones.
 STAGES = (
-    ("foundation", {"_version", "errors", "schema", "safety", "io", "progress", "outdir", "_pools", "blockwise"}),
+    ("foundation", {"_version", "errors", "schema", "safety", "io", "progress", "outdir", "_pools", "_heap", "blockwise"}),
     ("device", {"device", "patterns"}),
     ("physics", {"physics"}),
     ("fitting", {"fitting"}),
