@@ -285,6 +285,12 @@ class _Checks:
             raise InputError(f"tangent is parallel to the normal in {b['t_par']} texels", source)
 
 
+def _row_blocks(res: int):
+    """Slices of rows of an ``res`` x ``res`` map, :data:`ENCODE_BLOCK_TEXELS` texels (at least one row) each."""
+    step = max(1, ENCODE_BLOCK_TEXELS // res)
+    return (slice(r0, min(r0 + step, res)) for r0 in range(0, res, step))
+
+
 def _checked_blocks(svbrdf, source):
     """``(checks, mask, size, blocks)``: the maps' whole-map checks (shapes, mask, sample size) done, and a
     generator of ``(rows, block)`` over blocks of rows, each block checked into ``checks``
@@ -299,11 +305,9 @@ def _checked_blocks(svbrdf, source):
     if size.shape != (2,) or not np.all(np.isfinite(size)) or np.any(size <= 0):
         raise InputError(f"sample_size_mm must be two positive numbers, got {size.tolist()}", source)
     checks = _Checks()
-    step = max(1, ENCODE_BLOCK_TEXELS // res)
 
     def blocks():
-        for r0 in range(0, res, step):
-            rows = slice(r0, min(r0 + step, res))
+        for rows in _row_blocks(res):
             raw = {name: np.asarray(a[rows], np.float64) for name, a in maps.items()}
             yield rows, checks.block(raw, mask[rows])
 
@@ -396,9 +400,7 @@ def encode_textures(svbrdf, source=None, anisotropy: str = "auto") -> MaterialTe
 
     factor = np.asarray(checks.rho_s_max, np.float64)  # per channel, over the valid texels
     rho_s_map = svbrdf.specular_albedo
-    step = max(1, ENCODE_BLOCK_TEXELS // res)
-    for r0 in range(0, res, step):
-        rows = slice(r0, min(r0 + step, res))
+    for rows in _row_blocks(res):
         rho_s = np.where(mask[rows][..., None], np.maximum(np.asarray(rho_s_map[rows], np.float64), 0.0), 0.0)
         tex["specular_color"][rows] = _q8_srgb(np.where(factor > 0, rho_s / np.where(factor > 0, factor, 1.0), 0.0))
     carried = {"auto": strength_code > 0, "always": True, "never": False}[mode]
