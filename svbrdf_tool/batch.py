@@ -33,7 +33,7 @@ from .errors import InputError, SvbrdfError
 from .outdir import salvage_temp_folders
 from .outputs.report_html import write_batch_summary_html
 from .outputs.textures import DEFAULT_TEXTURE_SIZE
-from .reconstruct import CHUNKS_DIR, memory_needed, reconstruct_to_folder, reconstruction_inputs
+from .reconstruct import CHUNKS_DIR, counted_texture_size, memory_needed, reconstruct_to_folder, reconstruction_inputs
 from .safety import check_output
 from .schema import read_json
 
@@ -190,8 +190,8 @@ def batch(
         kwargs.update(executor="ray", address=address)
     if jobs > 1 and executor == "local" and len(todo) > 1:
         _check_jobs_memory(min(jobs, len(todo)), scans[todo[0]], reconstruct_kwargs.get("resolution", 1024),
-                           reconstruct_kwargs.get("texture_size", DEFAULT_TEXTURE_SIZE)
-                           if reconstruct_kwargs.get("materials", True) else 0)
+                           counted_texture_size(reconstruct_kwargs.get("materials", True),
+                                                reconstruct_kwargs.get("texture_size", DEFAULT_TEXTURE_SIZE)))
         kwargs.setdefault("workers", 1)
         # spawn, not fork: this process may already hold ONNX Runtime / BLAS thread pools,
         # and a forked child can deadlock on a lock one of their threads held

@@ -211,6 +211,11 @@ def memory_needed(resolution: int, n_patterns: int, in_memory: bool = True,
     return max(MEMORY_BASE_BYTES, outputs) + R ** 2 * FOLDER_BYTES_PER_TEXEL
 
 
+def counted_texture_size(materials: bool, texture_size: int | None) -> int | None:
+    """The material textures' size :func:`memory_needed` counts for a run: ``texture_size``, 0 without materials."""
+    return texture_size if materials else 0
+
+
 def _check_run_memory(resolution: int, scan, in_memory: bool = True,
                       texture_size: int | None = DEFAULT_TEXTURE_SIZE) -> None:
     """Refuse, before any pixel is read, a resolution whose maps would not fit in this machine's memory (a run
@@ -545,7 +550,8 @@ def reconstruct_to_folder(scan_dir, out_dir, model=None, config: ReconstructConf
     with atomic_output_dir(out_dir, overwrite=overwrite, inputs=inputs, keep=CHUNKS_DIR, resume=resume) as tmp:
         store_dir = tmp / CHUNKS_DIR
         scan = capture.load_scan(scan_dir, patterns=run_kwargs.get("patterns"))  # headers only
-        _check_run_memory(cfg.resolution, scan, in_memory=False, texture_size=texture_size if materials else 0)
+        _check_run_memory(cfg.resolution, scan, in_memory=False,
+                          texture_size=counted_texture_size(materials, texture_size))
         check_disk(tmp, cfg.resolution, materials, held=_tree_bytes(store_dir), n_patterns=scan.n_patterns)
         rec = run(scan_dir, model, cfg, store_dir=store_dir, resume=resume, scratch_dir=tmp, **run_kwargs)
         shutdown_idle_pool()  # the fit is done: its workers and shared memory (0.4 GB) go before the outputs
