@@ -6,6 +6,7 @@ lr 1e-3 as the common base, so that every variant differs only by what it names)
     ae:   old | sparse | param | param+sparse | rank<R> (per-panel low-rank specular head)
           | lh<W1>-<W2>... (latent-transform hidden widths)
     main: old | pos | distill[N] | lw<W> | sparse<M> | bal<B> | cos | b<BATCH> | lr<LR>
+          | dw<W> (every decoder hidden layer W wide, the depth kept)
 
     python benchmarks/bench_training.py ae old --minutes 1.5 --out runs/ab
     python benchmarks/bench_training.py main pos+distill900+lw1 --minutes 4 --ae runs/ab/ae-old --threads 1
@@ -50,6 +51,8 @@ def apply(d: dict, phase: str, variant: str) -> dict:
             d["arch"].update(encoder_input="parameters", encoder_hidden=[256, 256])
         elif v.startswith("lh"):
             d["arch"]["latent_hidden"] = [int(x) for x in v[2:].split("-")]
+        elif phase == "main" and v.startswith("dw"):
+            d["arch"]["decoder_hidden"] = [int(v[2:])] * len(d["arch"]["decoder_hidden"])
         elif v.startswith("rank"):
             d["arch"]["specular_rank"] = int(v[4:])
         elif v == "pos":
