@@ -7,7 +7,9 @@ reused: measured on a 4096² run, the main arena held 1.97 GB of which 0.58 GB w
 minutes, and the process's resident set grew from 2.37 to 2.84 GB over those minutes, which a
 ``malloc_trim(0)`` took back to 1.51 GB at once (docs/performance.md, "Resolution and memory").
 
-:func:`trim_heap` returns the free pages (``malloc_trim(0)`` releases whole free pages inside the
+:func:`heap_bound` sets the bound for a run's chunks: what the process holds once the free pages
+left by what ran before them (ingest's temporaries, which grow with the resolution) are given back,
+plus a headroom.  :func:`trim_heap` returns the free pages (``malloc_trim(0)`` releases whole free pages inside the
 heap too, not only its top) when the resident set is above a bound; below it, it costs one read of
 ``/proc/self/statm``.  Where the C library is not glibc (macOS, musl, Windows) it does nothing.
 """
@@ -53,3 +55,14 @@ def trim_heap(above: int) -> bool:
         return False
     trim(0)
     return True
+
+
+def heap_bound(headroom: int) -> int:
+    """The resident-set bound for :func:`trim_heap` in the work that follows: what this process holds now,
+    its heap's free pages given back first, plus ``headroom`` bytes.
+
+    Measured after a trim, the bound does not carry the holes earlier work (ingest, whose temporaries grow
+    with the resolution) left on the heap (docs/performance.md, "Resolution and memory").
+    """
+    trim_heap(0)
+    return (resident_bytes() or 0) + int(headroom)

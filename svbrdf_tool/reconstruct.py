@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from . import capture
-from ._heap import resident_bytes, trim_heap
+from ._heap import heap_bound, trim_heap
 from .capture.ingest import MeasurementFile, physical_memory_bytes
 from .chunks import TEXEL_BYTES, TEXEL_FIELDS, ChunkProcessor, ChunkTotals, aligned_chunk, chunk_slices
 from .blockwise import GridRows
@@ -409,13 +409,13 @@ def run(scan_dir, model=None, config: ReconstructConfig | None = None, *, patter
         results = run_chunks(model_dir, device, patterns_arr, n_experts, chunks, address=address, threads=1,
                              sparse=cfg.sparse, refine=cfg.refine, fit_config=cfg.fit)
     first = store.done
-    heap_bound = (resident_bytes() or 0) + HEAP_HEADROOM_BYTES
+    bound = heap_bound(HEAP_HEADROOM_BYTES)
     try:
         with Progress(n_valid, "reconstruct", unit="texels", enabled=progress) as bar, contextlib.closing(results):
             bar.update(sum(sl.stop - sl.start for sl in slices[:first]))
             for i, (sl, res) in enumerate(zip(todo, results), start=first):
                 store.write(i, sl.start, res)
-                trim_heap(heap_bound)  # the heap's holes, left by chunks of other sizes, go back to the system
+                trim_heap(bound)  # the heap's holes, left by chunks of other sizes, go back to the system
                 bar.update(sl.stop - sl.start)
     finally:
         store.close()

@@ -22,3 +22,14 @@ def test_holes_in_the_heap_go_back_to_the_system():
     after = _heap.resident_bytes()
     assert before - after > 64 << 20, (before, after)
     assert all(b[0] == 1.0 and b[-1] == 1.0 for b in blocks)  # what is in use is untouched
+
+
+@pytest.mark.skipif(_heap._malloc_trim() is None or _heap.resident_bytes() is None,
+                    reason="needs glibc's malloc_trim and /proc/self/statm")
+def test_the_bound_is_measured_without_the_holes_earlier_work_left():
+    blocks = [np.ones(8192, np.float64) for _ in range(4096)]  # 256 MiB on the heap, touched
+    del blocks[::2]  # 128 MiB of holes
+    holding = _heap.resident_bytes()
+    bound = _heap.heap_bound(1 << 20)
+    assert bound - (1 << 20) < holding - (64 << 20), (holding, bound)
+    assert bound - (1 << 20) > 0
