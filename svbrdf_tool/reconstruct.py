@@ -164,10 +164,11 @@ MEMORY_BASE_BYTES = 2000 << 20
 """Peak memory of a reconstruction besides what grows with the texels: the model, the two specular buffers of
 the pipelined chunks (2 x 8,192 x 12,288 float32), the fitting workers (docs/performance.md)."""
 HEAP_HEADROOM_BYTES = 1792 << 20
-"""What the chunks may add to the resident set the run had when they started before the heap's free pages are
-given back (:func:`svbrdf_tool._heap.trim_heap`, checked after each chunk): above what a 1024² run's chunks add
-(its main process peaks at 2.05-2.07 GB from about 0.6 GB), and a bound on a long run's heap fragmentation (a
-4096² run grew 2.37 -> 2.84 GB over 50 minutes without it; docs/performance.md)."""
+"""What the chunks may add to the resident set the run holds when they start (measured after a trim,
+:func:`svbrdf_tool._heap.heap_bound`: 245 MiB at 4096², 901 before it) before the heap's free pages are given
+back (:func:`svbrdf_tool._heap.trim_heap`, checked after each chunk): about what a 1024² run's chunks add (its
+main process peaks at 2.05-2.07 GB), and a bound on a long run's heap fragmentation (a 4096² run grew 2.37 ->
+2.84 GB over 50 minutes without it; docs/performance.md)."""
 MEMORY_BYTES_PER_TEXEL = 110
 """With the measurements in memory (:func:`reconstruct`): peak memory per texel besides them (12 bytes per
 pattern): the texel positions, the masks and the maps assembled after the measurements are freed; with the
