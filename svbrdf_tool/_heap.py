@@ -9,9 +9,9 @@ minutes, and the process's resident set grew from 2.37 to 2.84 GB over those min
 
 :func:`heap_bound` sets the bound for a run's chunks: what the process holds once the free pages
 left by what ran before them (ingest's temporaries, which grow with the resolution) are given back,
-plus a headroom.  :func:`trim_heap` returns the free pages (``malloc_trim(0)`` releases whole free pages inside the
-heap too, not only its top) when the resident set is above a bound; below it, it costs one read of
-``/proc/self/statm``.  Where the C library is not glibc (macOS, musl, Windows) it does nothing.
+plus a headroom.  :func:`trim_heap` returns the free pages (``malloc_trim(0)`` releases whole free
+pages inside the heap too, not only its top) when the resident set is above a bound; below it, it
+costs one read of ``/proc/self/statm``.  Where the C library is not glibc (macOS, musl, Windows) it does nothing.
 """
 
 import ctypes
