@@ -234,9 +234,13 @@ _TABLES: "OrderedDict[tuple, PatternGroupTable]" = OrderedDict()  # per process 
 def diffuse_jacobian(rig: Rig, rig_key: str, layout: GroupLayout, weights, positions_mm, normal,
                      spacing_mm: float) -> np.ndarray:
     """``D`` (N, J, 3): ``sum_G M_Gk`` over the groups lit at each texel's ``normal``, from a per-process
-    table of ``M`` that grows as texels arrive (texels on one plane, as a flat sample's), else exactly."""
+    table of ``M`` that grows as texels arrive (texels on one plane, as a flat sample's), else exactly.
+
+    Every planar set goes through the table, however few its texels (the restart's subsets of a chunk
+    often are): the table's nodes lie on a fixed lattice and each node's value depends on nothing but
+    its position, so a texel's ``D`` is the same whichever process, chunk or subset it comes in."""
     p = np.asarray(positions_mm, np.float64)
-    if p.shape[0] == 0 or np.ptp(p[:, 2]) >= 1e-6 or p.shape[0] < 32:
+    if p.shape[0] == 0 or np.ptp(p[:, 2]) >= 1e-6:
         return _lit_sum(exact_group_moments(rig, layout, weights, p), np.asarray(normal, np.float64))
     W = np.ascontiguousarray(weights, np.float64)
     key = (rig_key, hashlib.sha1(W.tobytes()).hexdigest(), float(p[0, 2]), float(spacing_mm))
@@ -581,17 +585,26 @@ def restart_normals(cfg: RefineConfig, rig: Rig, far: "FarField", pos, wo, meas,
     cands = np.concatenate([normal[:, None, :], np.broadcast_to(candidate_normals(cfg.restart_candidates, 45.0)[None],
                                                                 (N, cfg.restart_candidates, 3))], 1)
     frame0 = np.stack([tangent, np.cross(normal, tangent), normal], -1)
-    cost = np.empty((N, cands.shape[1]))
-    for c in range(cands.shape[1]):
-        frame = _rotate_normal_to(frame0, cands[:, c])
-        wo_loc = np.einsum("nji,nj->ni", frame, wo)
-        spec = specular_local(to_local(frame, wi), wo_loc, g, ax.astype(np.float32), ay.astype(np.float32))
+    C = cands.shape[1]
+    cost = np.empty((N, C))
+    # candidates in blocks, each block's (texel, candidate) pairs as one batch of rows: the same
+    # arithmetic as one candidate at a time, with a few dozen numpy calls per block instead of per candidate
+    cb = max(1, min(C, 4096 // max(N, 1)))
+    rep = lambda a, m: np.repeat(a, m, axis=0)
+    ax32, ay32 = ax.astype(np.float32), ay.astype(np.float32)
+    for c0 in range(0, C, cb):
+        m = min(cb, C - c0)
+        n_c = cands[:, c0:c0 + m].reshape(N * m, 3)
+        frame = _rotate_normal_to(rep(frame0, m), n_c)
+        wo_loc = np.einsum("nji,nj->ni", frame, rep(wo, m))
+        spec = specular_local(to_local(frame, rep(wi, m)), wo_loc, rep(g, m), rep(ax32, m), rep(ay32, m))
         B = _per_channel((spec @ far.weights).astype(np.float64), K)
-        A = _per_channel(np.einsum("njc,nc->nj", D, cands[:, c]), K)
+        A = _per_channel(np.einsum("njc,nc->nj", rep(D, m), n_c), K)
         A = np.where((wo_loc[:, 2] > 0)[:, None, None], np.maximum(A, 0), 0.0)
-        rd, rs = _albedos(A, B, meas_t, w, hi)
-        r = meas_t - rd[..., None] * A - rs[..., None] * B
-        cost[:, c] = np.sum(w * r * r, axis=(1, 2))
+        mt, wt = rep(meas_t, m), rep(w, m)
+        rd, rs = _albedos(A, B, mt, wt, hi)
+        r = mt - rd[..., None] * A - rs[..., None] * B
+        cost[:, c0:c0 + m] = np.sum(wt * r * r, axis=(1, 2)).reshape(N, m)
     best = np.argmin(cost, axis=1)
     gain = cost[np.arange(N), best] < cfg.restart_gain * cost[:, 0]
     return cands[np.arange(N), best], gain & (best > 0)
