@@ -129,8 +129,12 @@ class RefineConfig:
     """Texels whose residual after the local refinement is above this get a global restart."""
     restart_candidates: int = 64
     """Candidate normals of the restart (spread over 45 degrees around +z; 0: no restarts)."""
-    restart_gain: float = 0.7
-    """A restart runs where the best candidate's coarse data cost is below this times the current one's."""
+    restart_gain: float = 1.0
+    """A restart runs where the best candidate's coarse data cost is below this times the current one's.
+    1: wherever a candidate scores better at all (the restarted refinement is kept only where it lowers the
+    residual).  Chosen on 2,048 texels of the brushed ground truth decoded by the shipped model: 0.7 gave
+    normal median / p90 1.55 / 7.42 degrees, 0.9 1.46 / 6.22, 1.0 1.39 / 5.90, at the same refinement time
+    (the restarted texels are few); the training distribution, fabric, leather and wood unchanged or better."""
     min_residual: float = 0.015
     """Texels whose relative measurement residual at the start is below this already explain their
     photographs to about the noise floor (1-2 % for an HDR capture): they are left as they are."""
