@@ -18,7 +18,10 @@ So a refined network's error that stays above this row's refined error is the ne
 near it is what the scan's measurements support at this resolution.
 
     python benchmarks/bench_scan_oracle.py [--materials brushed,fabric] [--resolution 256] [--camera-scale 0.25]
-        [--texels 3000] [--out runs/scan-oracle]
+        [--texels 3000] [--out runs/scan-oracle] [--network] [--sweep]
+
+``--network`` adds the start a reconstruction has (the model's decode of the same texels' measurements);
+``--sweep`` refines with several priors on the normal's tilt besides the default.
 
 Scans are simulated as the quality benchmark does (seed 0, the shipped model's patterns) into --out;
 the bundled example's scan (brushed, 256², camera 0.25) is used as it is when --materials brushed and the
@@ -28,6 +31,7 @@ defaults are asked for.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -37,10 +41,21 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def refine_settings(sweep: bool = False) -> dict:
+    """label -> RefineConfig (None: the lumitexel fit alone): the default, and with ``sweep`` other tilt priors."""
+    from svbrdf_tool.fitting.refine import RefineConfig
+
+    settings = {"fit": None, "fit + refine": RefineConfig()}
+    if sweep:
+        for sd in (1.0, 2.0, 8.0):
+            settings[f"fit + refine, sigma_rot {sd:g} deg"] = dataclasses.replace(RefineConfig(), sigma_rot_deg=sd)
+    return settings
+
+
 def scan_oracle(scan: Path, resolution: int, n: int, seed: int = 0, model: str | None = None,
                 refines: dict | None = None) -> dict:
     """Errors of the fits per start (``truth``: exact lumitexels; ``network``: ``model``'s decode of the scan's
-    measurements) and refinement setting (``refines``: label -> RefineConfig or None)."""
+    measurements) and refinement setting (``refines``: label -> RefineConfig or None; :func:`refine_settings`)."""
     from svbrdf_tool.capture import ingest
     from svbrdf_tool.compare import compare
     from svbrdf_tool.fitting import FitConfig, fit_lumitexels
@@ -80,7 +95,7 @@ def scan_oracle(scan: Path, resolution: int, n: int, seed: int = 0, model: str |
     ref = SVBRDF(rd_rgb[None], rs_rgb[None], nrm[None], tan[None], rough[None], np.ones((1, idx.size), bool))
     out = {"texels": int(idx.size)}
     for start, (d_in, s_in) in starts.items():
-        for label, rcfg in (refines or {"fit": None, "fit + refine": FitConfig.refined().refine}).items():
+        for label, rcfg in (refines or refine_settings()).items():
             t0 = time.perf_counter()
             fit = fit_lumitexels(rig, pos, d_in, s_in, rgb, meas.patterns, workers=2, config=FitConfig(refine=rcfg),
                                  led_intensity_rgb=device.led_intensity)
@@ -103,15 +118,9 @@ def main(argv=None):
     ap.add_argument("--sweep", action="store_true",
                     help="refine with several priors on the normal's tilt (sigma_rot_deg) besides the default")
     args = ap.parse_args(argv)
-    import dataclasses
-
-    from svbrdf_tool.fitting.refine import RefineConfig
     from svbrdf_tool.simulate import simulate
 
-    refines = {"fit": None, "fit + refine": RefineConfig()}
-    if args.sweep:
-        for sd in (1.0, 2.0, 8.0):
-            refines[f"fit + refine, sigma_rot {sd:g} deg"] = dataclasses.replace(RefineConfig(), sigma_rot_deg=sd)
+    refines = refine_settings(args.sweep)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -121,9 +130,8 @@ def main(argv=None):
           "rho_d abs. median | rho_s rel. median | s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for mat in args.materials.split(","):
-        bundled = ROOT / "examples" / "brushed" / "scan"
         if mat == "brushed" and args.resolution == 256 and args.camera_scale == 0.25:
-            scan = bundled
+            scan = ROOT / "examples" / "brushed" / "scan"
         else:
             scan = out / f"{mat}-{args.resolution}-scan"
             if not (scan / "scan.json").exists():
