@@ -45,10 +45,11 @@ def refine_settings(sweep: bool = False) -> dict:
     """label -> RefineConfig (None: the lumitexel fit alone): the default, and with ``sweep`` other tilt priors."""
     from svbrdf_tool.fitting.refine import RefineConfig
 
-    settings = {"fit": None, "fit + refine": RefineConfig()}
+    base = RefineConfig()
+    settings = {"fit": None, "fit + refine": base}
     if sweep:
         for sd in (1.0, 2.0, 8.0):
-            settings[f"fit + refine, sigma_rot {sd:g} deg"] = dataclasses.replace(RefineConfig(), sigma_rot_deg=sd)
+            settings[f"fit + refine, sigma_rot {sd:g} deg"] = dataclasses.replace(base, sigma_rot_deg=sd)
     return settings
 
 
